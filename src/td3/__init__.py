@@ -1,0 +1,25 @@
+"""td3: TD3 (Fujimoto et al. 2018) for Gymnasium continuous control, in JAX."""
+
+from td3.config import PRESETS, TD3Config, preset
+from td3.errors import CheckpointError, ConfigError, EnvError, NonFiniteError, RunDirError, TD3Error
+from td3.loop import TrainResult, resume, train
+from td3.policy import Policy, load
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "PRESETS",
+    "CheckpointError",
+    "ConfigError",
+    "EnvError",
+    "NonFiniteError",
+    "Policy",
+    "RunDirError",
+    "TD3Config",
+    "TD3Error",
+    "TrainResult",
+    "load",
+    "preset",
+    "resume",
+    "train",
+]

@@ -1,0 +1,128 @@
+"""The ``td3`` command: train, eval, video, plot."""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from td3.config import PRESETS, field_help
+from td3.errors import TD3Error
+
+
+def _fields_epilog() -> str:
+    """Every config field with its default and meaning; ``\\b`` stops click from re-wrapping."""
+    fields = [f"  {name:<17} {default:<10} {help}" for name, default, help in field_help()]
+    presets = [
+        "Presets (--preset):",
+        "  fujimoto  the authors' current code (default): 256-256, lr 3e-4, batch 256, 25k random steps",
+        "  paper     the 2018 paper: 400-300, lr 1e-3, batch 100, 10k random steps",
+        "  ddpg      the paper's DDPG: one critic, no target smoothing, no delay",
+        "  no-cdq, no-tps, no-dp   TD3 minus clipped double-Q / target smoothing / delay",
+    ]
+    head = "Config fields for --set field=value, with the fujimoto defaults:"
+    return "\b\n" + "\n".join([head, *fields]) + "\n\n\b\n" + "\n".join(presets)
+
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    rich_markup_mode=None,
+    help="TD3 (Fujimoto et al. 2018) for Gymnasium continuous-control tasks.",
+)
+
+
+@contextlib.contextmanager
+def _user_errors() -> Iterator[None]:
+    """Print td3's own errors as one line and exit 2; anything else is a bug and keeps its traceback."""
+    try:
+        yield
+    except TD3Error as err:
+        typer.echo(f"td3: error: {err}", err=True)
+        raise typer.Exit(2) from None
+
+
+@app.command(epilog=_fields_epilog())
+def train(
+    env_id: Annotated[
+        str | None, typer.Argument(help="Gymnasium env id, e.g. Ant-v5 or module:EnvId")
+    ] = None,
+    steps: Annotated[int | None, typer.Option(help="env steps in total [default: 1000000]")] = None,
+    seed: Annotated[int, typer.Option(help="seed of networks, exploration, replay and envs")] = 0,
+    preset: Annotated[str, typer.Option(help=f"settings to start from: {', '.join(PRESETS)}")] = "fujimoto",
+    set_: Annotated[
+        list[str] | None, typer.Option("--set", help="override a config field, field=value (repeatable)")
+    ] = None,
+    out: Annotated[
+        Path | None, typer.Option(help="run directory [default: runs/<env>__<preset>__s<seed>__<time>]")
+    ] = None,
+    resume: Annotated[Path | None, typer.Option(help="continue the run in this directory")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress output")] = False,
+) -> None:
+    """Train TD3 on ENV_ID, writing config.json, eval.csv, episodes.csv, TensorBoard and checkpoints."""
+    from td3.config import parse_overrides
+    from td3.config import preset as make_preset
+    from td3.loop import resume as resume_run
+    from td3.loop import train as train_run
+
+    with _user_errors():
+        if resume is not None:
+            if env_id is not None or set_ or out is not None:
+                raise_usage("--resume continues a run as configured; drop ENV_ID, --set and --out")
+            result = resume_run(resume, steps=steps, progress=not quiet)
+        else:
+            if env_id is None:
+                raise_usage("give an ENV_ID to train on (e.g. td3 train Pendulum-v1), or --resume DIR")
+            config = make_preset(preset, env_id, **parse_overrides(set_ or []))
+            result = train_run(
+                env_id,
+                config,
+                steps=steps if steps is not None else 1_000_000,
+                seed=seed,
+                preset_name=preset,
+                out=out,
+                progress=not quiet,
+            )
+    if result.interrupted:
+        raise typer.Exit(130)
+    if not quiet and result.eval_returns.size:
+        typer.echo(
+            f"final eval return {result.eval_returns.mean():.1f} +- {result.eval_returns.std():.1f} "
+            f"over {result.eval_returns.size} episodes; run directory: {result.run_dir}"
+        )
+
+
+def raise_usage(message: str) -> None:
+    from td3.errors import ConfigError
+
+    raise ConfigError(message)
+
+
+@app.command("eval")
+def eval_(
+    run_dir: Annotated[Path, typer.Argument(help="a run directory written by td3 train")],
+    episodes: Annotated[int, typer.Option(help="episodes to run", min=1)] = 10,
+    seed: Annotated[
+        int, typer.Option(help="seed of the first episode's reset; episode i uses seed+i")
+    ] = 1000,
+) -> None:
+    """Evaluate a trained agent deterministically and print each episode's return."""
+    from td3.evaluate import evaluate_run
+
+    with _user_errors():
+        returns, lengths, step = evaluate_run(run_dir, episodes=episodes, seed=seed)
+    for i, (ret, length) in enumerate(zip(returns, lengths, strict=True)):
+        typer.echo(f"episode {i}: return {ret:.2f} (length {length})")
+    typer.echo(f"checkpoint step {step}: mean {returns.mean():.2f} std {returns.std():.2f} over {episodes}")
+
+
+def main() -> None:
+    app(prog_name="td3")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

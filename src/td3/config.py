@@ -1,0 +1,202 @@
+"""TD3Config, the presets, and validation whose errors say the fix.
+
+Field defaults are the `fujimoto` preset: the authors' current public code. Every field is documented
+in its ``metadata["help"]``; ``td3 train --help`` prints those lines, so they are the CLI's documentation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any
+
+from td3.errors import ConfigError
+
+
+def _f(default: Any, help: str) -> Any:
+    return field(default=default, metadata={"help": help})
+
+
+@dataclass(frozen=True)
+class TD3Config:
+    """Every setting of a TD3 run. Frozen; validated on construction."""
+
+    hidden_sizes: tuple[int, ...] = _f((256, 256), "hidden layer widths of actor and critics (ReLU)")
+    actor_lr: float = _f(3e-4, "Adam learning rate of the actor")
+    critic_lr: float = _f(3e-4, "Adam learning rate of the critics")
+    batch_size: int = _f(256, "mini-batch size sampled uniformly from replay (step 4)")
+    buffer_size: int = _f(1_000_000, "replay capacity in transitions (step 1)")
+    start_steps: int = _f(25_000, "initial steps of uniform random actions; updates start after them")
+    expl_noise: float = _f(0.1, "std of Gaussian exploration noise, in [-1, 1] action units")
+    policy_noise: float = _f(0.2, "std of target policy smoothing noise (step 6); 0 disables smoothing")
+    noise_clip: float = _f(0.5, "clip of the target smoothing noise (step 6)")
+    num_critics: int = _f(2, "critics trained and min-ed in the target (step 8); 1 = no clipped double-Q")
+    policy_delay: int = _f(2, "critic updates per actor and target update (steps 13-15); 1 = no delay")
+    tau: float = _f(0.005, "Polyak rate of the target networks (steps 14-15), in (0, 1]")
+    gamma: float = _f(0.99, "discount factor (step 9), in [0, 1]")
+    eval_every: int = _f(5_000, "env steps between deterministic evaluations")
+    eval_episodes: int = _f(10, "episodes per evaluation")
+    checkpoint_every: int = _f(50_000, "env steps between checkpoints (0 = only at the end and on stop)")
+    log_every: int = _f(1_000, "env steps between TensorBoard scalars and plain log lines")
+
+    def __post_init__(self) -> None:
+        _check_types(self)
+        _check_ranges(self)
+
+    def replace(self, **changes: Any) -> TD3Config:
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        out = dataclasses.asdict(self)
+        out["hidden_sizes"] = list(self.hidden_sizes)
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TD3Config:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ConfigError(f"unknown config field(s) {unknown}; known fields: {sorted(names)}")
+        data = dict(data)
+        if "hidden_sizes" in data:
+            data["hidden_sizes"] = tuple(data["hidden_sizes"])
+        return cls(**data)
+
+
+def _type_name(tp: Any) -> str:
+    return {int: "an integer", float: "a number", bool: "true or false"}.get(tp, str(tp))
+
+
+def _check_types(cfg: TD3Config) -> None:
+    hints = typing.get_type_hints(TD3Config)
+    for f in dataclasses.fields(cfg):
+        value, tp = getattr(cfg, f.name), hints[f.name]
+        if tp is float:
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+            if ok:
+                object.__setattr__(cfg, f.name, float(value))
+        elif tp is int:
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        elif typing.get_origin(tp) is tuple:
+            ok = (
+                isinstance(value, tuple)
+                and len(value) > 0
+                and all(isinstance(v, int) and not isinstance(v, bool) for v in value)
+            )
+        else:  # pragma: no cover - every field is covered above
+            ok = True
+        if not ok:
+            want = "a comma-separated list of integers" if tp not in (int, float) else _type_name(tp)
+            raise ConfigError(f"{f.name} must be {want}, got {value!r}")
+
+
+def _check_ranges(c: TD3Config) -> None:
+    def need(ok: bool, msg: str) -> None:
+        if not ok:
+            raise ConfigError(msg)
+
+    for name in ("actor_lr", "critic_lr", "tau", "gamma", "expl_noise", "policy_noise", "noise_clip"):
+        need(math.isfinite(getattr(c, name)), f"{name} must be a finite number, got {getattr(c, name)}")
+    need(all(h >= 1 for h in c.hidden_sizes), f"hidden_sizes must be positive, got {c.hidden_sizes}")
+    need(c.actor_lr > 0, f"actor_lr must be > 0, got {c.actor_lr}")
+    need(c.critic_lr > 0, f"critic_lr must be > 0, got {c.critic_lr}")
+    need(c.batch_size >= 1, f"batch_size must be >= 1, got {c.batch_size}")
+    need(c.buffer_size >= 1, f"buffer_size must be >= 1, got {c.buffer_size}")
+    need(
+        c.batch_size <= c.buffer_size,
+        f"batch_size ({c.batch_size}) must be <= buffer_size ({c.buffer_size}); "
+        "lower batch_size or raise buffer_size",
+    )
+    need(c.start_steps >= 0, f"start_steps must be >= 0, got {c.start_steps}")
+    need(c.expl_noise >= 0, f"expl_noise must be >= 0, got {c.expl_noise}")
+    need(c.policy_noise >= 0, f"policy_noise must be >= 0, got {c.policy_noise}")
+    need(c.noise_clip >= 0, f"noise_clip must be >= 0, got {c.noise_clip}")
+    need(c.num_critics in (1, 2), f"num_critics must be 1 or 2, got {c.num_critics}")
+    need(c.policy_delay >= 1, f"policy_delay must be >= 1, got {c.policy_delay}")
+    need(0 < c.tau <= 1, f"tau must be in (0, 1], got {c.tau}")
+    need(0 <= c.gamma <= 1, f"gamma must be in [0, 1], got {c.gamma}")
+    need(c.eval_every >= 1, f"eval_every must be >= 1, got {c.eval_every}")
+    need(c.eval_episodes >= 1, f"eval_episodes must be >= 1, got {c.eval_episodes}")
+    need(c.checkpoint_every >= 0, f"checkpoint_every must be >= 0, got {c.checkpoint_every}")
+    need(c.log_every >= 1, f"log_every must be >= 1, got {c.log_every}")
+
+
+# The paper uses 1,000 random steps on these three small tasks (Fujimoto et al. 2018, appendix).
+_PAPER_SHORT_START = ("InvertedPendulum", "InvertedDoublePendulum", "Reacher")
+
+_PRESETS: dict[str, dict[str, Any]] = {
+    # The authors' current code: 256-256, lr 3e-4, batch 256, 25k random steps.
+    "fujimoto": {},
+    # The 2018 paper (and the course the project's source follows): 400-300, lr 1e-3, batch 100.
+    "paper": dict(hidden_sizes=(400, 300), actor_lr=1e-3, critic_lr=1e-3, batch_size=100, start_steps=10_000),
+    # The paper's re-tuned DDPG ("OurDDPG"): one critic, no smoothing, no delay.
+    "ddpg": dict(num_critics=1, policy_noise=0.0, policy_delay=1),
+    # The paper's ablations (Table 2): TD3 minus one change each.
+    "no-cdq": dict(num_critics=1),
+    "no-tps": dict(policy_noise=0.0),
+    "no-dp": dict(policy_delay=1),
+}
+
+PRESETS: tuple[str, ...] = tuple(_PRESETS)
+
+
+def preset(name: str, env_id: str | None = None, **overrides: Any) -> TD3Config:
+    """The named preset's config, adjusted for ``env_id`` where the paper does, with overrides.
+
+    >>> preset("paper", "Ant-v5").hidden_sizes
+    (400, 300)
+    """
+    if name not in _PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+    values = dict(_PRESETS[name])
+    if name == "paper" and env_id and env_id.split(":")[-1].startswith(_PAPER_SHORT_START):
+        values["start_steps"] = 1_000
+    values.update(overrides)
+    return TD3Config.from_dict(values)
+
+
+def parse_overrides(pairs: list[str] | tuple[str, ...]) -> dict[str, Any]:
+    """Parse ``field=value`` strings (the CLI's ``--set``) into typed values, or raise ConfigError."""
+    hints = typing.get_type_hints(TD3Config)
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        name, sep, raw = pair.partition("=")
+        name, raw = name.strip(), raw.strip()
+        if not sep or not name:
+            raise ConfigError(f"--set expects field=value, got {pair!r}")
+        if name not in hints:
+            import difflib
+
+            close = difflib.get_close_matches(name, list(hints), n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else f"; fields: {', '.join(hints)}"
+            raise ConfigError(f"unknown config field {name!r}{hint}")
+        out[name] = _parse_value(name, hints[name], raw)
+    return out
+
+
+def _parse_value(name: str, tp: Any, raw: str) -> Any:
+    try:
+        if tp is int:
+            return int(raw.replace("_", ""))
+        if tp is float:
+            return float(raw)
+        if typing.get_origin(tp) is tuple or isinstance(tp, types.GenericAlias):
+            return tuple(int(v) for v in raw.replace("x", ",").split(",") if v.strip())
+    except ValueError:
+        pass
+    want = "a comma-separated list of integers" if tp not in (int, float) else _type_name(tp)
+    raise ConfigError(f"{name} must be {want}, got {raw!r}")
+
+
+def field_help() -> list[tuple[str, str, str]]:
+    """(name, default, help) of every field, for ``--help``."""
+    rows = []
+    for f in dataclasses.fields(TD3Config):
+        default = f.default
+        shown = ",".join(map(str, default)) if isinstance(default, tuple) else repr(default)
+        rows.append((f.name, shown, f.metadata["help"]))
+    return rows

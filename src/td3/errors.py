@@ -1,0 +1,26 @@
+"""User-facing errors. Each message is one line that names the problem and the fix; the CLI prints it
+without a traceback."""
+
+
+class TD3Error(Exception):
+    """Base of every error td3 raises on purpose."""
+
+
+class ConfigError(TD3Error, ValueError):
+    """An invalid setting."""
+
+
+class EnvError(TD3Error, ValueError):
+    """An environment td3 cannot train on, or one that cannot be made."""
+
+
+class NonFiniteError(TD3Error, FloatingPointError):
+    """NaN or inf in an observation or reward."""
+
+
+class RunDirError(TD3Error, FileExistsError):
+    """A run directory that is missing, foreign, or holds a different run."""
+
+
+class CheckpointError(TD3Error, ValueError):
+    """A checkpoint that is corrupt, truncated, foreign, or does not match the run."""

@@ -1,0 +1,81 @@
+"""Deterministic evaluation: the policy without noise, on env instances separate from training.
+
+Episode i of every evaluation starts from ``reset(seed=seed + i)``, so evaluations are stateless
+and comparable across steps (the authors' code also re-seeds its evaluation env each time).
+Several env instances run in lockstep so the policy is called once per step for all of them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+from td3.errors import NonFiniteError
+
+BatchPolicy = Callable[[np.ndarray], np.ndarray]
+
+
+def evaluate(
+    policy: BatchPolicy, envs: Sequence[gym.Env], episodes: int, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Returns and lengths of ``episodes`` deterministic episodes.
+
+    ``policy`` maps a (len(envs), obs_dim) batch to actions in the envs' action units; rows of
+    finished envs are padding, so the batch shape (and any jit cache) never changes.
+    """
+    n = len(envs)
+    returns = np.zeros(episodes, np.float64)
+    lengths = np.zeros(episodes, np.int64)
+    obs = np.zeros((n, int(np.prod(envs[0].observation_space.shape))), np.float32)
+    slot_episode = [-1] * n  # which episode each env is running, -1 = idle
+    next_episode = 0
+
+    def start(slot: int) -> None:
+        nonlocal next_episode
+        if next_episode < episodes:
+            o, _ = envs[slot].reset(seed=seed + next_episode)
+            obs[slot] = o
+            slot_episode[slot] = next_episode
+            next_episode += 1
+        else:
+            slot_episode[slot] = -1
+
+    for slot in range(n):
+        start(slot)
+    while any(e >= 0 for e in slot_episode):
+        actions = np.asarray(policy(obs))
+        for slot, ep in enumerate(slot_episode):
+            if ep < 0:
+                continue
+            o, r, terminated, truncated, _ = envs[slot].step(actions[slot])
+            if not (np.all(np.isfinite(o)) and np.isfinite(r)):
+                raise NonFiniteError(
+                    f"evaluation episode {ep} produced a non-finite observation or reward at its "
+                    f"step {lengths[ep] + 1}; check the environment"
+                )
+            obs[slot] = o
+            returns[ep] += float(r)
+            lengths[ep] += 1
+            if terminated or truncated:
+                start(slot)
+    return returns, lengths
+
+
+def evaluate_run(
+    run_dir: str | Path, episodes: int = 10, seed: int = 1000
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Deterministic returns and lengths of a run directory's latest checkpoint, and its step."""
+    from td3.envs import make_env
+    from td3.errors import EnvError
+    from td3.policy import load
+
+    loaded = load(run_dir)
+    env_id = loaded.record.get("env_id")
+    if env_id is None:
+        raise EnvError(f"{run_dir} was trained on a custom env; evaluate it from Python with td3.load")
+    envs = [make_env(env_id) for _ in range(min(episodes, 10))]
+    returns, lengths = evaluate(loaded.policy.normalized, envs, episodes, seed)
+    return returns, lengths, loaded.step

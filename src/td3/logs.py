@@ -1,0 +1,176 @@
+"""What a run writes as it goes: eval.csv, episodes.csv, TensorBoard events and the progress display.
+
+CSV rows are flushed as they are written, so a run stopped at any moment leaves readable files.
+On resume, rows past the checkpoint's step are dropped (they belong to steps that will be re-run).
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+EVAL_COLUMNS = ("step", "return_mean", "return_std", "return_min", "return_max", "episodes", "wall_s")
+EPISODE_COLUMNS = ("step", "return", "length")
+
+
+class CsvLog:
+    """An append-only CSV file with a fixed header."""
+
+    def __init__(self, path: Path, columns: tuple[str, ...]) -> None:
+        self.path, self.columns = path, columns
+        new = not path.exists() or path.stat().st_size == 0
+        self._file = open(path, "a", newline="")  # noqa: SIM115 - closed in close()
+        self._writer = csv.writer(self._file)
+        if new:
+            self._writer.writerow(columns)
+            self._file.flush()
+
+    def write(self, *values: Any) -> None:
+        self._writer.writerow(values)
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def truncate_csv(path: Path, max_step: int) -> None:
+    """Keep the header and the rows with step <= max_step; atomic (temp file, then rename)."""
+    if not path.exists():
+        return
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        return
+    kept = [rows[0]] + [r for r in rows[1:] if r and int(r[0]) <= max_step]
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with open(tmp, "w", newline="") as f:
+        csv.writer(f).writerows(kept)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def read_csv(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+class Progress:
+    """A rich progress bar on a terminal; plain lines (one per evaluation) otherwise."""
+
+    def __init__(self, total: int, start: int, description: str, enabled: bool = True) -> None:
+        self.total, self.enabled = total, enabled
+        self.interactive = enabled and sys.stderr.isatty()
+        self._t0, self._s0 = time.perf_counter(), start
+        self.step, self.last_eval = start, float("nan")
+        self._bar = None
+        if self.interactive:
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                TextColumn,
+                TimeElapsedColumn,
+                TimeRemainingColumn,
+            )
+            from rich.progress import Progress as RichProgress
+
+            self._bar = RichProgress(
+                TextColumn("[bold]{task.description}"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TextColumn("{task.fields[rate]:>6.0f} steps/s"),
+                TextColumn("eval {task.fields[eval]}"),
+                TimeElapsedColumn(),
+                TextColumn("ETA"),
+                TimeRemainingColumn(),
+                refresh_per_second=4,
+            )
+            self._task = self._bar.add_task(description, total=total, completed=start, rate=0.0, eval="-")
+            self._bar.start()
+
+    @property
+    def rate(self) -> float:
+        elapsed = time.perf_counter() - self._t0
+        return (self.step - self._s0) / elapsed if elapsed > 0 else 0.0
+
+    def advance(self, step: int) -> None:
+        self.step = step
+        if self._bar is not None and (step % 100 == 0 or step == self.total):
+            self._bar.update(self._task, completed=step, rate=self.rate)
+
+    def evaluated(self, step: int, mean: float, std: float) -> None:
+        self.last_eval = mean
+        if self._bar is not None:
+            self._bar.update(self._task, eval=f"{mean:.1f}")
+        elif self.enabled:
+            remaining = (self.total - step) / self.rate if self.rate > 0 else float("nan")
+            print(
+                f"step {step}/{self.total}  eval {mean:.1f} +- {std:.1f}  "
+                f"{self.rate:.0f} steps/s  ETA {_hms(remaining)}",
+                flush=True,
+            )
+
+    def message(self, text: str) -> None:
+        if not self.enabled:
+            return
+        if self._bar is not None:
+            self._bar.console.print(text)
+        else:
+            print(text, flush=True)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.stop()
+
+
+def _hms(seconds: float) -> str:
+    if seconds != seconds:  # NaN
+        return "-"
+    s = int(seconds)
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
+class RunLogger:
+    """eval.csv, episodes.csv and TensorBoard scalars of one run directory."""
+
+    def __init__(self, run_dir: Path, resume_step: int | None = None) -> None:
+        from tensorboardX import SummaryWriter
+
+        if resume_step is not None:
+            truncate_csv(run_dir / "eval.csv", resume_step)
+            truncate_csv(run_dir / "episodes.csv", resume_step)
+        self.eval = CsvLog(run_dir / "eval.csv", EVAL_COLUMNS)
+        self.episodes = CsvLog(run_dir / "episodes.csv", EPISODE_COLUMNS)
+        self.tb = SummaryWriter(str(run_dir / "tb"), purge_step=resume_step, flush_secs=30)
+
+    def episode(self, step: int, ret: float, length: int) -> None:
+        self.episodes.write(step, f"{ret:.6g}", length)
+        self.tb.add_scalar("train/episode_return", ret, step)
+        self.tb.add_scalar("train/episode_length", length, step)
+
+    def evaluation(self, step: int, returns: Any, wall_s: float) -> None:
+        self.eval.write(
+            step,
+            f"{returns.mean():.6g}",
+            f"{returns.std():.6g}",
+            f"{returns.min():.6g}",
+            f"{returns.max():.6g}",
+            len(returns),
+            f"{wall_s:.2f}",
+        )
+        self.tb.add_scalar("eval/return_mean", float(returns.mean()), step)
+        self.tb.add_scalar("eval/return_std", float(returns.std()), step)
+
+    def scalars(self, step: int, values: dict[str, float]) -> None:
+        for name, value in values.items():
+            if value == value:  # skip NaN (e.g. no actor update in the window)
+                self.tb.add_scalar(name, value, step)
+
+    def close(self) -> None:
+        self.eval.close()
+        self.episodes.close()
+        self.tb.close()

@@ -1,0 +1,397 @@
+"""The host loop: random start, exploration, one update per env step, evaluation, checkpoints.
+
+The host owns the environment and the replay buffer; the device owns the math (``TD3.update``).
+Per env step the only host-device traffic is the observation in and the action out (and the
+sampled mini-batch in). Randomness comes from one seeded numpy Generator (actions, exploration
+noise, mini-batch indices, reset seeds) and the JAX key inside the TrainState (smoothing noise).
+
+Resume is exact: a checkpoint holds the TrainState, the buffer, the Generator state and, for the
+episode in progress, its reset seed and the actions taken since. Resuming resets the training env
+with that seed and replays those actions, which restores any deterministic env (MuJoCo qpos, qvel,
+warm-start, time; wrappers' counters; the env's own RNG) without reaching into its internals.
+"""
+
+from __future__ import annotations
+
+import copy
+import signal
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from td3 import checkpoint, rundir
+from td3.config import TD3Config, preset
+from td3.envs import EnvLike, env_name, make_env, space_info
+from td3.errors import CheckpointError, ConfigError, EnvError, NonFiniteError
+from td3.evaluate import evaluate
+from td3.logs import Progress, RunLogger
+from td3.policy import Policy
+from td3.replay import ReplayBuffer
+from td3.update import TD3, TrainState
+
+EVAL_SEED_OFFSET = 100  # the eval env is seeded seed + 100, as in the authors' code
+MAX_PARALLEL_EVAL_ENVS = 10
+
+
+@dataclass
+class Episode:
+    """The training episode in progress: enough to rebuild the env's state by replay."""
+
+    reset_seed: int
+    obs: np.ndarray
+    actions: list[np.ndarray] = field(default_factory=list)
+    ret: float = 0.0
+
+
+@dataclass
+class Carry:
+    """Everything the loop carries from one env step to the next; a checkpoint saves all of it."""
+
+    state: TrainState
+    buffer: ReplayBuffer
+    rng: np.random.Generator
+    episode: Episode
+    t: int = 0  # env steps done
+    elapsed: float = 0.0  # wall seconds spent, over all sessions of the run
+    episodes_done: int = 0
+
+
+@dataclass
+class TrainResult:
+    """What ``train`` returns."""
+
+    run_dir: Path
+    agent: TD3
+    state: TrainState
+    steps: int
+    eval_returns: np.ndarray
+    action_low: np.ndarray
+    action_high: np.ndarray
+    interrupted: bool = False
+
+    def policy(self) -> Policy:
+        """The deterministic policy, mapping observations to actions in the env's own units."""
+        return Policy(self.agent, self.state.actor, self.action_low, self.action_high)
+
+
+class _StopFlag:
+    """SIGINT/SIGTERM set a flag; the loop checkpoints at the next step boundary and stops."""
+
+    def __init__(self) -> None:
+        self.raised: str | None = None
+        self._old: dict[int, Any] = {}
+
+    def __enter__(self) -> _StopFlag:
+        try:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handle)
+        except ValueError:  # not the main thread: no signal handling
+            self._old.clear()
+        return self
+
+    def _handle(self, signum: int, _frame: Any) -> None:
+        if self.raised is not None and signum == signal.SIGINT:
+            raise KeyboardInterrupt  # second Ctrl-C: stop now
+        self.raised = signal.Signals(signum).name
+
+    def __exit__(self, *_: Any) -> None:
+        for sig, handler in self._old.items():
+            signal.signal(sig, handler)
+
+
+def _check_finite(obs: np.ndarray, reward: float, step: int) -> None:
+    if not np.all(np.isfinite(obs)):
+        raise NonFiniteError(
+            f"the environment returned a NaN or inf observation at step {step}; "
+            "fix the env (or wrap it to sanitise observations) and start again"
+        )
+    if not np.isfinite(reward):
+        raise NonFiniteError(f"the environment returned a NaN or inf reward ({reward}) at step {step}")
+
+
+def train(
+    env: EnvLike,
+    config: TD3Config | None = None,
+    *,
+    steps: int = 1_000_000,
+    seed: int = 0,
+    preset_name: str = "fujimoto",
+    out: str | Path | None = None,
+    progress: bool = True,
+) -> TrainResult:
+    """Train TD3 on ``env`` (a Gymnasium id, an Env instance or a factory) and write a run directory.
+
+    ``config`` defaults to the preset named ``preset_name``. Returns a TrainResult holding the
+    final state, the last evaluation's returns and the run directory.
+    """
+    if not isinstance(steps, int) or isinstance(steps, bool) or steps <= 0:
+        raise ConfigError(f"steps must be a positive integer, got {steps!r}")
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
+    name = env_name(env)
+    config = config if config is not None else preset(preset_name, name if isinstance(env, str) else None)
+    train_env = make_env(env)
+    run_dir = Path(out) if out is not None else rundir.default_run_dir(name, preset_name, seed)
+    record = {
+        "env_id": env if isinstance(env, str) else None,
+        "env_name": name,
+        "preset": preset_name,
+        "seed": seed,
+        "steps": steps,
+        "config": config.to_dict(),
+        "spaces": space_info(train_env),
+    }
+    rundir.create(run_dir, record)
+    return _Run(run_dir, record, config, train_env, env).run(steps, restored=None, show=progress)
+
+
+def resume(
+    run_dir: str | Path,
+    *,
+    steps: int | None = None,
+    env: EnvLike | None = None,
+    progress: bool = True,
+) -> TrainResult:
+    """Continue a run from its latest checkpoint to its configured step count (or ``steps``).
+
+    Runs trained on an env id remake it; runs trained on a custom env need ``env`` again.
+    """
+    run_dir = Path(run_dir)
+    record = rundir.read_config(run_dir)
+    groups, meta = checkpoint.load(run_dir / "checkpoints")
+    try:
+        config = TD3Config.from_dict(record["config"])
+    except (KeyError, TypeError) as err:
+        raise CheckpointError(f"{run_dir / 'config.json'} has no valid config ({err})") from None
+    env_like: EnvLike | None = env if env is not None else record.get("env_id")
+    if env_like is None:
+        raise EnvError(f"{run_dir} was trained on a custom env; resume it from Python: resume(DIR, env=...)")
+    train_env = make_env(env_like)
+    if space_info(train_env) != record["spaces"]:
+        raise CheckpointError(
+            f"the env's spaces {space_info(train_env)['observation_space']} / "
+            f"{space_info(train_env)['action_space']} do not match the run's "
+            f"{record['spaces']['observation_space']} / {record['spaces']['action_space']}"
+        )
+    target = steps if steps is not None else int(record["steps"])
+    if target < meta["step"]:
+        raise ConfigError(f"--steps {target} is below the checkpoint's step {meta['step']}")
+    if target != record["steps"]:
+        record["steps"] = target
+        rundir.write_json_atomic(run_dir / "config.json", record)
+    return _Run(run_dir, record, config, train_env, env_like).run(target, (groups, meta), progress)
+
+
+class _Run:
+    """One training run in one directory."""
+
+    def __init__(
+        self, run_dir: Path, record: dict[str, Any], config: TD3Config, train_env: Any, env_like: EnvLike
+    ) -> None:
+        self.run_dir, self.record, self.config = run_dir, record, config
+        self.env = train_env
+        spaces = record["spaces"]
+        self.agent = TD3(config, spaces["obs_dim"], spaces["act_dim"])
+        self.seed = int(record["seed"])
+        self.low = np.asarray(spaces["action_low"], np.float32)
+        self.high = np.asarray(spaces["action_high"], np.float32)
+        n_eval = min(config.eval_episodes, MAX_PARALLEL_EVAL_ENVS)
+        self.eval_envs = [_eval_env(env_like) for _ in range(n_eval)]
+        self._update = jax.jit(self.agent.update, donate_argnums=0)
+        self._act = jax.jit(self.agent.act)
+
+    # -- state -------------------------------------------------------------------------------
+
+    def _fresh(self) -> Carry:
+        state = self.agent.init(jax.random.PRNGKey(self.seed))  # steps 2-3
+        buffer = ReplayBuffer(self.config.buffer_size, self.agent.obs_dim, self.agent.act_dim)  # step 1
+        rng = np.random.default_rng(self.seed)
+        reset_seed = int(rng.integers(2**31))
+        obs, _ = self.env.reset(seed=reset_seed)
+        obs = np.asarray(obs, np.float32)
+        _check_finite(obs, 0.0, 0)
+        return Carry(state, buffer, rng, Episode(reset_seed, obs))
+
+    def _save(self, carry: Carry) -> None:
+        episode = carry.episode
+        actions = np.asarray(episode.actions, np.float32).reshape(-1, self.agent.act_dim)
+        groups = {
+            "state": checkpoint.tree_to_arrays(carry.state),
+            "replay": carry.buffer.arrays(),
+            "episode": {"actions": actions, "obs": episode.obs},
+        }
+        meta = {
+            "rng": carry.rng.bit_generator.state,
+            "episode": {"reset_seed": episode.reset_seed, "return": episode.ret},
+            "elapsed_s": carry.elapsed,
+            "episodes_done": carry.episodes_done,
+        }
+        checkpoint.save(self.run_dir / "checkpoints", carry.t, groups, meta)
+
+    def _restore(self, groups: dict[str, dict[str, np.ndarray]], meta: dict[str, Any]) -> Carry:
+        template = self.agent.init(jax.random.PRNGKey(self.seed))
+        state = checkpoint.arrays_to_tree(template, groups["state"], "checkpoint state")
+        state = jax.tree.map(jnp.asarray, state)
+        try:
+            buffer = ReplayBuffer.from_arrays(groups["replay"])
+            rng = np.random.default_rng()
+            rng.bit_generator.state = meta["rng"]
+            ep_meta, ep_arrays = meta["episode"], groups["episode"]
+            episode = Episode(int(ep_meta["reset_seed"]), ep_arrays["obs"], ret=float(ep_meta["return"]))
+            carry = Carry(
+                state,
+                buffer,
+                rng,
+                episode,
+                int(meta["step"]),
+                float(meta["elapsed_s"]),
+                int(meta["episodes_done"]),
+            )
+        except (KeyError, ValueError, TypeError) as err:
+            raise CheckpointError(f"checkpoint in {self.run_dir} is inconsistent ({err})") from None
+        if buffer.obs.shape[1] != self.agent.obs_dim or buffer.capacity != self.config.buffer_size:
+            raise CheckpointError("the checkpoint's replay buffer does not match the run's settings")
+        # Rebuild the env's state: same reset seed, same actions.
+        obs, _ = self.env.reset(seed=episode.reset_seed)
+        for action in ep_arrays["actions"]:
+            obs, *_ = self.env.step(action)
+            episode.actions.append(action)
+        if not np.array_equal(np.asarray(obs, np.float32), episode.obs):
+            raise CheckpointError(
+                "replaying the episode in progress did not reproduce its observation: this env is not "
+                "deterministic, so it cannot be resumed exactly"
+            )
+        return carry
+
+    # -- the loop ----------------------------------------------------------------------------
+
+    def _eval_policy(self, state: TrainState) -> Callable[[np.ndarray], np.ndarray]:
+        return lambda obs: np.asarray(self._act(state.actor, obs))
+
+    def run(self, steps: int, restored: Any, show: bool) -> TrainResult:
+        c, agent = self.config, self.agent
+        if restored is None:
+            state, buffer, rng = self._fresh_state()
+            seed0 = int(rng.integers(2**31))
+            obs, _ = self.env.reset(seed=seed0)
+            episode = Episode(seed0, np.asarray(obs, np.float32))
+            t, elapsed, episodes_done = 0, 0.0, 0
+        else:
+            state, buffer, rng, episode, t, elapsed, episodes_done = self._restore(*restored)
+        logger = RunLogger(self.run_dir, resume_step=t if restored is not None else None)
+        bar = Progress(steps, t, self.record["env_name"], enabled=show)
+        bar.message(f"run directory: {self.run_dir}")
+        t_start = time.perf_counter() - elapsed
+        last_returns = np.zeros(0)
+        metrics: list[dict[str, jax.Array]] = []
+        tick_t, tick_step = time.perf_counter(), t
+        ckpt = c.checkpoint_every
+        interrupted = None
+
+        def do_eval(step: int) -> np.ndarray:
+            returns, _ = evaluate(
+                self._eval_policy(state), self.eval_envs, c.eval_episodes, self.seed + EVAL_SEED_OFFSET
+            )
+            logger.evaluation(step, returns, time.perf_counter() - t_start)
+            bar.evaluated(step, float(returns.mean()), float(returns.std()))
+            return returns
+
+        try:
+            with _StopFlag() as stop:
+                if t == 0:
+                    last_returns = do_eval(0)
+                while t < steps:
+                    if t < c.start_steps:
+                        action = rng.uniform(-1.0, 1.0, agent.act_dim).astype(np.float32)
+                    else:
+                        mean = np.asarray(self._act(state.actor, episode.obs))
+                        noise = rng.normal(0.0, c.expl_noise, agent.act_dim)
+                        action = np.clip(mean + noise, -1.0, 1.0).astype(np.float32)
+                    next_obs, reward, terminated, truncated, _ = self.env.step(action)
+                    next_obs = np.asarray(next_obs, np.float32)
+                    reward = float(reward)
+                    _check_finite(next_obs, reward, t + 1)
+                    buffer.add(episode.obs, action, reward, next_obs, terminated)  # step 1
+                    episode.actions.append(action)
+                    episode.ret += reward
+                    episode.obs = next_obs
+                    if t >= c.start_steps and len(buffer) >= c.batch_size:
+                        state, m = self._update(state, buffer.sample(rng, c.batch_size))  # steps 4-15
+                        metrics.append(m)
+                    t += 1
+                    if terminated or truncated:
+                        logger.episode(t, episode.ret, len(episode.actions))
+                        episodes_done += 1
+                        seed_e = int(rng.integers(2**31))
+                        obs, _ = self.env.reset(seed=seed_e)
+                        obs = np.asarray(obs, np.float32)
+                        _check_finite(obs, 0.0, t)
+                        episode = Episode(seed_e, obs)
+                    if t % c.log_every == 0:
+                        now = time.perf_counter()
+                        rate = (t - tick_step) / (now - tick_t)
+                        tick_t, tick_step = now, t
+                        logger.scalars(t, {"perf/steps_per_s": rate, **_mean_metrics(metrics)})
+                        metrics.clear()
+                    if t % c.eval_every == 0 or t == steps:
+                        last_returns = do_eval(t)
+                    bar.advance(t)
+                    if (ckpt and t % ckpt == 0) or t == steps or stop.raised:
+                        self._save(
+                            t, state, buffer, rng, episode, time.perf_counter() - t_start, episodes_done
+                        )
+                    if stop.raised:
+                        interrupted = stop.raised
+                        break
+        except BaseException as err:
+            bar.close()
+            logger.close()
+            status = "interrupted" if isinstance(err, KeyboardInterrupt) else "failed"
+            rundir.set_status(self.run_dir, status, t, message=str(err).splitlines()[0] if str(err) else "")
+            raise
+        bar.close()
+        logger.close()
+        if interrupted:
+            rundir.set_status(
+                self.run_dir, "interrupted", t, f"stopped by {interrupted}; resume with --resume"
+            )
+            bar.message(
+                f"stopped at step {t} ({interrupted}); continue with: td3 train --resume {self.run_dir}"
+            )
+        else:
+            rundir.set_status(self.run_dir, "complete", t)
+        return TrainResult(
+            self.run_dir, agent, state, t, last_returns, self.low, self.high, interrupted is not None
+        )
+
+
+def _eval_env(env_like: EnvLike) -> Any:
+    """A separate env instance for evaluation: remade from an id or factory, else a deep copy."""
+    if isinstance(env_like, gym.Env):
+        try:
+            return make_env(copy.deepcopy(env_like))
+        except Exception as err:  # noqa: BLE001 - any failure to copy means the same fix
+            raise EnvError(
+                f"cannot copy the Env instance for evaluation ({type(err).__name__}); "
+                "pass a factory instead, e.g. train(lambda: MyEnv(), ...)"
+            ) from None
+    return make_env(env_like)
+
+
+def _mean_metrics(metrics: list[dict[str, jax.Array]]) -> dict[str, float]:
+    if not metrics:
+        return {}
+    host = jax.device_get(metrics)
+    out = {}
+    for name in host[0]:
+        values = np.asarray([m[name] for m in host], np.float64)
+        finite = values[np.isfinite(values)]
+        out[f"losses/{name}"] = float(finite.mean()) if finite.size else float("nan")
+    return out

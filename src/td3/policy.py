@@ -1,0 +1,65 @@
+"""A trained policy as a plain callable, and ``load(DIR)`` to get one from a run directory."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from td3 import checkpoint, rundir
+from td3.config import TD3Config
+from td3.errors import CheckpointError
+from td3.update import TD3
+
+
+class Policy:
+    """``policy(obs) -> action``: deterministic pi_phi(s), mapped to the env's own action bounds.
+
+    Takes one observation or a batch (leading axis) and returns the same layout.
+    """
+
+    def __init__(self, agent: TD3, actor: Any, low: np.ndarray, high: np.ndarray) -> None:
+        self.agent, self.actor = agent, actor
+        self.low, self.high = np.asarray(low, np.float32), np.asarray(high, np.float32)
+        self._act = jax.jit(agent.act)
+
+    def normalized(self, obs: np.ndarray) -> np.ndarray:
+        """The action in [-1, 1], as the learner sees it."""
+        obs = np.asarray(obs, np.float32)
+        single = obs.ndim == 1
+        batch = obs.reshape(1, -1) if single else obs.reshape(obs.shape[0], -1)
+        out = np.asarray(self._act(self.actor, batch))
+        return out[0] if single else out
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        a = self.normalized(obs)
+        return self.low + (a + 1.0) * 0.5 * (self.high - self.low)
+
+
+@dataclass
+class Loaded:
+    """What ``load`` returns: the policy, its config and the run's config.json record."""
+
+    policy: Policy
+    config: TD3Config
+    record: dict[str, Any]
+    step: int
+
+
+def load(run_dir: str | Path) -> Loaded:
+    """The trained policy of a run directory (from its latest checkpoint), without pickle."""
+    run_dir = Path(run_dir)
+    record = rundir.read_config(run_dir)
+    groups, meta = checkpoint.load(run_dir / "checkpoints")
+    config = TD3Config.from_dict(record["config"])
+    spaces = record["spaces"]
+    agent = TD3(config, spaces["obs_dim"], spaces["act_dim"])
+    template = agent.init(jax.random.PRNGKey(0))
+    if "state" not in groups:
+        raise CheckpointError(f"checkpoint in {run_dir} holds no network state")
+    state = checkpoint.arrays_to_tree(template, groups["state"], "checkpoint state")
+    policy = Policy(agent, state.actor, spaces["action_low"], spaces["action_high"])
+    return Loaded(policy, config, record, int(meta["step"]))

@@ -1,0 +1,147 @@
+"""The learner's state and the pure TD3 update: the paper's 15 steps on one screen.
+
+``TD3.update(state, batch) -> (state, metrics)`` is a pure function of one pytree; jit it once.
+DDPG and the ablations are the same update with switches (``num_critics``, ``policy_noise``,
+``policy_delay``). The policy delay is data: ``state.step`` decides, inside ``lax.cond``, whether
+the actor and targets move, so changing step never recompiles.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from td3.config import TD3Config
+from td3.networks import Actor, Critics
+
+Params = Any
+
+
+class Batch(NamedTuple):
+    """A mini-batch of transitions (s, a, r, s', terminated); actions in [-1, 1]."""
+
+    obs: jax.Array
+    action: jax.Array
+    reward: jax.Array
+    next_obs: jax.Array
+    terminated: jax.Array
+
+
+class TrainState(struct.PyTreeNode):
+    """Everything the update reads and writes."""
+
+    actor: Params
+    critic: Params
+    actor_target: Params
+    critic_target: Params
+    actor_opt: optax.OptState
+    critic_opt: optax.OptState
+    step: jax.Array  # number of critic updates done so far (int32)
+    key: jax.Array  # PRNG key for the target smoothing noise
+
+
+class TD3(struct.PyTreeNode):
+    """Networks and optimizers for one config and one pair of space sizes; methods are pure."""
+
+    config: TD3Config = struct.field(pytree_node=False)
+    obs_dim: int = struct.field(pytree_node=False)
+    act_dim: int = struct.field(pytree_node=False)
+
+    @property
+    def actor_net(self) -> Actor:
+        return Actor(self.config.hidden_sizes, self.act_dim)
+
+    def critic_net(self, num_critics: int | None = None) -> Critics:
+        return Critics(self.config.hidden_sizes, num_critics or self.config.num_critics)
+
+    @property
+    def actor_tx(self) -> optax.GradientTransformation:
+        return optax.adam(self.config.actor_lr)
+
+    @property
+    def critic_tx(self) -> optax.GradientTransformation:
+        return optax.adam(self.config.critic_lr)
+
+    def init(self, key: jax.Array) -> TrainState:
+        """Step 2 and 3: actor, critics, and target copies of each."""
+        actor_key, critic_key, noise_key = jax.random.split(key, 3)
+        obs = jnp.zeros((1, self.obs_dim), jnp.float32)
+        act = jnp.zeros((1, self.act_dim), jnp.float32)
+        actor = self.actor_net.init(actor_key, obs)
+        critic = self.critic_net().init(critic_key, obs, act)
+        return TrainState(
+            actor=actor,
+            critic=critic,
+            actor_target=jax.tree.map(jnp.copy, actor),
+            critic_target=jax.tree.map(jnp.copy, critic),
+            actor_opt=self.actor_tx.init(actor),
+            critic_opt=self.critic_tx.init(critic),
+            step=jnp.zeros((), jnp.int32),
+            key=noise_key,
+        )
+
+    def act(self, actor: Params, obs: jax.Array) -> jax.Array:
+        """The deterministic policy pi_phi(s), in [-1, 1]."""
+        return self.actor_net.apply(actor, obs)
+
+    def q1(self, critic: Params, obs: jax.Array, action: jax.Array) -> jax.Array:
+        """Q_theta1 alone: the first member of the critic ensemble."""
+        first = jax.tree.map(lambda p: p[:1], critic)
+        return self.critic_net(1).apply(first, obs, action)[0]
+
+    def update(self, state: TrainState, batch: Batch) -> tuple[TrainState, dict[str, jax.Array]]:
+        """One critic update, and on every policy_delay-th call one actor and target update."""
+        c = self.config
+        key, noise_key = jax.random.split(state.key)
+        next_action = self.act(state.actor_target, batch.next_obs)  # step 5: a' = pi_phi'(s')
+        noise = c.policy_noise * jax.random.normal(noise_key, next_action.shape)  # step 6: per row, per dim
+        noise = jnp.clip(noise, -c.noise_clip, c.noise_clip)
+        next_action = jnp.clip(next_action + noise, -1.0, 1.0)
+        next_q = self.critic_net().apply(state.critic_target, batch.next_obs, next_action)  # step 7
+        y_next = jnp.min(next_q, axis=0)  # step 8: clipped double-Q (a no-op with one critic)
+        y = batch.reward + c.gamma * (1.0 - batch.terminated) * y_next  # step 9: truncation bootstraps
+        y = jax.lax.stop_gradient(y)
+
+        def critic_loss(critic: Params) -> tuple[jax.Array, jax.Array]:
+            q = self.critic_net().apply(critic, batch.obs, batch.action)  # step 10
+            return jnp.sum(jnp.mean((q - y) ** 2, axis=1)), q  # step 11: sum of the critics' MSEs
+
+        (loss_q, q), grads = jax.value_and_grad(critic_loss, has_aux=True)(state.critic)
+        updates, critic_opt = self.critic_tx.update(grads, state.critic_opt)  # step 12
+        critic = optax.apply_updates(state.critic, updates)
+        step = state.step + 1
+
+        def delayed(_: None) -> tuple[Params, optax.OptState, Params, Params, jax.Array]:
+            def actor_loss(actor: Params) -> jax.Array:
+                return -jnp.mean(self.q1(critic, batch.obs, self.act(actor, batch.obs)))  # step 13
+
+            loss_pi, grads = jax.value_and_grad(actor_loss)(state.actor)
+            updates, actor_opt = self.actor_tx.update(grads, state.actor_opt)  # step 13: Adam, actor only
+            actor = optax.apply_updates(state.actor, updates)
+            actor_target = optax.incremental_update(actor, state.actor_target, c.tau)  # step 14
+            critic_target = optax.incremental_update(critic, state.critic_target, c.tau)  # step 15
+            return actor, actor_opt, actor_target, critic_target, loss_pi
+
+        def hold(_: None) -> tuple[Params, optax.OptState, Params, Params, jax.Array]:
+            nan = jnp.full((), jnp.nan, jnp.float32)
+            return state.actor, state.actor_opt, state.actor_target, state.critic_target, nan
+
+        actor, actor_opt, actor_target, critic_target, loss_pi = jax.lax.cond(
+            step % c.policy_delay == 0, delayed, hold, None
+        )
+        new_state = TrainState(
+            actor=actor,
+            critic=critic,
+            actor_target=actor_target,
+            critic_target=critic_target,
+            actor_opt=actor_opt,
+            critic_opt=critic_opt,
+            step=step,
+            key=key,
+        )
+        metrics = {"critic_loss": loss_q, "actor_loss": loss_pi, "q_mean": jnp.mean(q)}
+        return new_state, metrics
