@@ -276,100 +276,102 @@ class _Run:
         return lambda obs: np.asarray(self._act(state.actor, obs))
 
     def run(self, steps: int, restored: Any, show: bool) -> TrainResult:
-        c, agent = self.config, self.agent
-        if restored is None:
-            state, buffer, rng = self._fresh_state()
-            seed0 = int(rng.integers(2**31))
-            obs, _ = self.env.reset(seed=seed0)
-            episode = Episode(seed0, np.asarray(obs, np.float32))
-            t, elapsed, episodes_done = 0, 0.0, 0
-        else:
-            state, buffer, rng, episode, t, elapsed, episodes_done = self._restore(*restored)
-        logger = RunLogger(self.run_dir, resume_step=t if restored is not None else None)
-        bar = Progress(steps, t, self.record["env_name"], enabled=show)
+        carry = self._fresh() if restored is None else self._restore(*restored)
+        logger = RunLogger(self.run_dir, resume_step=carry.t if restored is not None else None)
+        bar = Progress(steps, carry.t, self.record["env_name"], enabled=show)
         bar.message(f"run directory: {self.run_dir}")
-        t_start = time.perf_counter() - elapsed
-        last_returns = np.zeros(0)
-        metrics: list[dict[str, jax.Array]] = []
-        tick_t, tick_step = time.perf_counter(), t
-        ckpt = c.checkpoint_every
-        interrupted = None
-
-        def do_eval(step: int) -> np.ndarray:
-            returns, _ = evaluate(
-                self._eval_policy(state), self.eval_envs, c.eval_episodes, self.seed + EVAL_SEED_OFFSET
+        stop = _StopFlag()
+        try:
+            with stop:
+                last_returns = self._loop(carry, steps, logger, bar, stop)
+        except BaseException as err:
+            status = "interrupted" if isinstance(err, KeyboardInterrupt) else "failed"
+            message = str(err).splitlines()[0] if str(err) else type(err).__name__
+            rundir.set_status(self.run_dir, status, carry.t, message)
+            raise
+        finally:
+            bar.close()
+            logger.close()
+        if stop.raised:
+            rundir.set_status(self.run_dir, "interrupted", carry.t, f"stopped by {stop.raised}")
+            bar.message(
+                f"stopped at step {carry.t} ({stop.raised}); continue: td3 train --resume {self.run_dir}"
             )
+        else:
+            rundir.set_status(self.run_dir, "complete", carry.t)
+        return TrainResult(
+            self.run_dir,
+            self.agent,
+            carry.state,
+            carry.t,
+            last_returns,
+            self.low,
+            self.high,
+            bool(stop.raised),
+        )
+
+    def _loop(
+        self, carry: Carry, steps: int, logger: RunLogger, bar: Progress, stop: _StopFlag
+    ) -> np.ndarray:
+        """Env steps until ``steps`` or a stop signal; mutates ``carry``; returns the last eval's returns."""
+        c, act_dim = self.config, self.agent.act_dim
+        t_start = time.perf_counter() - carry.elapsed
+        tick_t, tick_step = time.perf_counter(), carry.t
+        metrics: list[dict[str, jax.Array]] = []
+        last_returns = np.zeros(0)
+
+        def evaluation(step: int) -> np.ndarray:
+            policy = self._eval_policy(carry.state)
+            returns, _ = evaluate(policy, self.eval_envs, c.eval_episodes, self.seed + EVAL_SEED_OFFSET)
             logger.evaluation(step, returns, time.perf_counter() - t_start)
             bar.evaluated(step, float(returns.mean()), float(returns.std()))
             return returns
 
-        try:
-            with _StopFlag() as stop:
-                if t == 0:
-                    last_returns = do_eval(0)
-                while t < steps:
-                    if t < c.start_steps:
-                        action = rng.uniform(-1.0, 1.0, agent.act_dim).astype(np.float32)
-                    else:
-                        mean = np.asarray(self._act(state.actor, episode.obs))
-                        noise = rng.normal(0.0, c.expl_noise, agent.act_dim)
-                        action = np.clip(mean + noise, -1.0, 1.0).astype(np.float32)
-                    next_obs, reward, terminated, truncated, _ = self.env.step(action)
-                    next_obs = np.asarray(next_obs, np.float32)
-                    reward = float(reward)
-                    _check_finite(next_obs, reward, t + 1)
-                    buffer.add(episode.obs, action, reward, next_obs, terminated)  # step 1
-                    episode.actions.append(action)
-                    episode.ret += reward
-                    episode.obs = next_obs
-                    if t >= c.start_steps and len(buffer) >= c.batch_size:
-                        state, m = self._update(state, buffer.sample(rng, c.batch_size))  # steps 4-15
-                        metrics.append(m)
-                    t += 1
-                    if terminated or truncated:
-                        logger.episode(t, episode.ret, len(episode.actions))
-                        episodes_done += 1
-                        seed_e = int(rng.integers(2**31))
-                        obs, _ = self.env.reset(seed=seed_e)
-                        obs = np.asarray(obs, np.float32)
-                        _check_finite(obs, 0.0, t)
-                        episode = Episode(seed_e, obs)
-                    if t % c.log_every == 0:
-                        now = time.perf_counter()
-                        rate = (t - tick_step) / (now - tick_t)
-                        tick_t, tick_step = now, t
-                        logger.scalars(t, {"perf/steps_per_s": rate, **_mean_metrics(metrics)})
-                        metrics.clear()
-                    if t % c.eval_every == 0 or t == steps:
-                        last_returns = do_eval(t)
-                    bar.advance(t)
-                    if (ckpt and t % ckpt == 0) or t == steps or stop.raised:
-                        self._save(
-                            t, state, buffer, rng, episode, time.perf_counter() - t_start, episodes_done
-                        )
-                    if stop.raised:
-                        interrupted = stop.raised
-                        break
-        except BaseException as err:
-            bar.close()
-            logger.close()
-            status = "interrupted" if isinstance(err, KeyboardInterrupt) else "failed"
-            rundir.set_status(self.run_dir, status, t, message=str(err).splitlines()[0] if str(err) else "")
-            raise
-        bar.close()
-        logger.close()
-        if interrupted:
-            rundir.set_status(
-                self.run_dir, "interrupted", t, f"stopped by {interrupted}; resume with --resume"
-            )
-            bar.message(
-                f"stopped at step {t} ({interrupted}); continue with: td3 train --resume {self.run_dir}"
-            )
-        else:
-            rundir.set_status(self.run_dir, "complete", t)
-        return TrainResult(
-            self.run_dir, agent, state, t, last_returns, self.low, self.high, interrupted is not None
-        )
+        if carry.t == 0:
+            last_returns = evaluation(0)
+        rng, buffer = carry.rng, carry.buffer
+        while carry.t < steps:
+            t, episode = carry.t, carry.episode
+            if t < c.start_steps:
+                action = rng.uniform(-1.0, 1.0, act_dim).astype(np.float32)
+            else:
+                mean = np.asarray(self._act(carry.state.actor, episode.obs))
+                noise = rng.normal(0.0, c.expl_noise, act_dim)
+                action = np.clip(mean + noise, -1.0, 1.0).astype(np.float32)
+            next_obs, reward, terminated, truncated, _ = self.env.step(action)
+            next_obs, reward = np.asarray(next_obs, np.float32), float(reward)
+            _check_finite(next_obs, reward, t + 1)
+            buffer.add(episode.obs, action, reward, next_obs, terminated)  # step 1
+            episode.actions.append(action)
+            episode.ret += reward
+            episode.obs = next_obs
+            if t >= c.start_steps and len(buffer) >= c.batch_size:
+                carry.state, m = self._update(carry.state, buffer.sample(rng, c.batch_size))  # steps 4-15
+                metrics.append(m)
+            carry.t = t = t + 1
+            if terminated or truncated:
+                logger.episode(t, episode.ret, len(episode.actions))
+                carry.episodes_done += 1
+                reset_seed = int(rng.integers(2**31))
+                obs, _ = self.env.reset(seed=reset_seed)
+                obs = np.asarray(obs, np.float32)
+                _check_finite(obs, 0.0, t)
+                carry.episode = Episode(reset_seed, obs)
+            if t % c.log_every == 0:
+                now = time.perf_counter()
+                rate = (t - tick_step) / (now - tick_t)
+                tick_t, tick_step = now, t
+                logger.scalars(t, {"perf/steps_per_s": rate, **_mean_metrics(metrics)})
+                metrics.clear()
+            if t % c.eval_every == 0 or t == steps:
+                last_returns = evaluation(t)
+            bar.advance(t)
+            if (c.checkpoint_every and t % c.checkpoint_every == 0) or t == steps or stop.raised:
+                carry.elapsed = time.perf_counter() - t_start
+                self._save(carry)
+            if stop.raised:
+                break
+        return last_returns
 
 
 def _eval_env(env_like: EnvLike) -> Any:
