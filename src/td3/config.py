@@ -127,6 +127,9 @@ def _check_ranges(c: TD3Config) -> None:
 
 # The paper uses 1,000 random steps on these three small tasks (Fujimoto et al. 2018, appendix).
 _PAPER_SHORT_START = ("InvertedPendulum", "InvertedDoublePendulum", "Reacher")
+# Classic-control tasks (not in the paper) learn within ~20k steps, less than the 25k random steps of the
+# MuJoCo presets; every preset starts learning on them after 1,000 random steps instead.
+_CLASSIC_SHORT_START = ("Pendulum", "MountainCarContinuous")
 
 _PRESETS: dict[str, dict[str, Any]] = {
     # The authors' current code: 256-256, lr 3e-4, batch 256, 25k random steps.
@@ -153,7 +156,8 @@ def preset(name: str, env_id: str | None = None, **overrides: Any) -> TD3Config:
     if name not in _PRESETS:
         raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
     values = dict(_PRESETS[name])
-    if name == "paper" and env_id and env_id.split(":")[-1].startswith(_PAPER_SHORT_START):
+    task = env_id.split(":")[-1] if env_id else ""
+    if task.startswith(_CLASSIC_SHORT_START) or (name == "paper" and task.startswith(_PAPER_SHORT_START)):
         values["start_steps"] = 1_000
     values.update(overrides)
     return TD3Config.from_dict(values)

@@ -83,14 +83,22 @@ def check_spaces(env: gym.Env) -> None:
         raise EnvError(f"action bounds need high > low, got low={low.tolist()} high={high.tolist()}")
 
 
-def make_env(env: EnvLike, render_mode: str | None = None) -> gym.Env:
+def make_env(
+    env: EnvLike, render_mode: str | None = None, make_kwargs: dict[str, Any] | None = None
+) -> gym.Env:
     """An env ready for td3: spaces checked, actions in [-1, 1], observations flat float32.
 
     ``env`` is a Gymnasium id (``module:EnvId`` imports ``module`` first, as ``gymnasium.make``
     does), an ``Env`` instance (used as it is, so do not share it), or a zero-argument factory.
+    ``make_kwargs`` (ids only) go to ``gymnasium.make``, e.g. ``{"width": 320, "height": 240}``
+    for a MuJoCo env's ``rgb_array`` frames.
     """
+    if make_kwargs and not isinstance(env, str):
+        raise EnvError("make_kwargs only apply to an env id; configure the Env instance or factory yourself")
     if isinstance(env, str):
-        kwargs = {"render_mode": render_mode} if render_mode else {}
+        kwargs = dict(make_kwargs or {})
+        if render_mode:
+            kwargs["render_mode"] = render_mode
         base = _make_from_id(env, **kwargs)
     elif isinstance(env, gym.Env):
         base = env

@@ -14,6 +14,7 @@ warm-start, time; wrappers' counters; the env's own RNG) without reaching into i
 from __future__ import annotations
 
 import copy
+import functools
 import signal
 import time
 from collections.abc import Callable
@@ -35,6 +36,11 @@ from td3.logs import Progress, RunLogger
 from td3.policy import Policy
 from td3.replay import ReplayBuffer
 from td3.update import TD3, TrainState
+
+# Jitted once per (config, space sizes): TD3 is a frozen, hashable dataclass, so runs with equal settings
+# in one process (seeds, resumes, tests) share the compiled update.
+_update = jax.jit(TD3.update, static_argnums=0, donate_argnums=1)
+_act = jax.jit(TD3.act, static_argnums=0)
 
 EVAL_SEED_OFFSET = 100  # the eval env is seeded seed + 100, as in the authors' code
 MAX_PARALLEL_EVAL_ENVS = 10
@@ -204,8 +210,8 @@ class _Run:
         self.high = np.asarray(spaces["action_high"], np.float32)
         n_eval = min(config.eval_episodes, MAX_PARALLEL_EVAL_ENVS)
         self.eval_envs = [_eval_env(env_like) for _ in range(n_eval)]
-        self._update = jax.jit(self.agent.update, donate_argnums=0)
-        self._act = jax.jit(self.agent.act)
+        self._update = functools.partial(_update, self.agent)
+        self._act = functools.partial(_act, self.agent)
 
     # -- state -------------------------------------------------------------------------------
 
@@ -280,6 +286,11 @@ class _Run:
         logger = RunLogger(self.run_dir, resume_step=carry.t if restored is not None else None)
         bar = Progress(steps, carry.t, self.record["env_name"], enabled=show)
         bar.message(f"run directory: {self.run_dir}")
+        if self.config.start_steps >= steps > carry.t:
+            bar.message(
+                f"note: start_steps ({self.config.start_steps}) >= steps ({steps}): this run only takes "
+                "random actions and never learns; lower it with --set start_steps=N"
+            )
         stop = _StopFlag()
         try:
             with stop:

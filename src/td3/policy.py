@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -14,6 +15,8 @@ from td3.config import TD3Config
 from td3.errors import CheckpointError
 from td3.update import TD3
 
+_act = jax.jit(TD3.act, static_argnums=0)
+
 
 class Policy:
     """``policy(obs) -> action``: deterministic pi_phi(s), mapped to the env's own action bounds.
@@ -24,7 +27,7 @@ class Policy:
     def __init__(self, agent: TD3, actor: Any, low: np.ndarray, high: np.ndarray) -> None:
         self.agent, self.actor = agent, actor
         self.low, self.high = np.asarray(low, np.float32), np.asarray(high, np.float32)
-        self._act = jax.jit(agent.act)
+        self._act = functools.partial(_act, agent)
 
     def normalized(self, obs: np.ndarray) -> np.ndarray:
         """The action in [-1, 1], as the learner sees it."""

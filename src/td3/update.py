@@ -93,18 +93,23 @@ class TD3(struct.PyTreeNode):
         first = jax.tree.map(lambda p: p[:1], critic)
         return self.critic_net(1).apply(first, obs, action)[0]
 
-    def update(self, state: TrainState, batch: Batch) -> tuple[TrainState, dict[str, jax.Array]]:
-        """One critic update, and on every policy_delay-th call one actor and target update."""
+    def target(self, state: TrainState, batch: Batch, noise_key: jax.Array) -> jax.Array:
+        """Steps 5-9: the Bellman target y for every row of the batch (no gradient flows through it)."""
         c = self.config
-        key, noise_key = jax.random.split(state.key)
         next_action = self.act(state.actor_target, batch.next_obs)  # step 5: a' = pi_phi'(s')
-        noise = c.policy_noise * jax.random.normal(noise_key, next_action.shape)  # step 6: per row, per dim
+        noise = c.policy_noise * jax.random.normal(noise_key, next_action.shape)  # step 6: per row and dim
         noise = jnp.clip(noise, -c.noise_clip, c.noise_clip)
         next_action = jnp.clip(next_action + noise, -1.0, 1.0)
         next_q = self.critic_net().apply(state.critic_target, batch.next_obs, next_action)  # step 7
         y_next = jnp.min(next_q, axis=0)  # step 8: clipped double-Q (a no-op with one critic)
         y = batch.reward + c.gamma * (1.0 - batch.terminated) * y_next  # step 9: truncation bootstraps
-        y = jax.lax.stop_gradient(y)
+        return jax.lax.stop_gradient(y)
+
+    def update(self, state: TrainState, batch: Batch) -> tuple[TrainState, dict[str, jax.Array]]:
+        """One critic update, and on every policy_delay-th call one actor and target update."""
+        c = self.config
+        key, noise_key = jax.random.split(state.key)
+        y = self.target(state, batch, noise_key)  # steps 5-9
 
         def critic_loss(critic: Params) -> tuple[jax.Array, jax.Array]:
             q = self.critic_net().apply(critic, batch.obs, batch.action)  # step 10

@@ -1,0 +1,210 @@
+"""Checkpoints: exact resume, kill -9 robustness, and refusal of bad files without touching them."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import jax
+import numpy as np
+import pytest
+
+import td3
+from td3.errors import CheckpointError, RunDirError
+
+
+def tiny(**changes) -> td3.TD3Config:
+    base = dict(
+        hidden_sizes=(32, 32),
+        start_steps=300,
+        batch_size=64,
+        eval_every=400,
+        eval_episodes=2,
+        checkpoint_every=500,
+    )
+    return td3.TD3Config(**{**base, **changes})
+
+
+class InterruptAt(gym.Wrapper):
+    """Sends this process SIGINT during its ``at``-th step: a Ctrl-C at a known moment."""
+
+    def __init__(self, env: gym.Env, at: int) -> None:
+        super().__init__(env)
+        self.at, self.count = at, 0
+
+    def step(self, action):
+        self.count += 1
+        if self.count == self.at:
+            os.kill(os.getpid(), signal.SIGINT)
+        return self.env.step(action)
+
+
+def _interrupting_factory(env_id: str, at: int):
+    """The first env made (the training env) is interrupted; evaluation envs are plain."""
+    made = []
+
+    def factory() -> gym.Env:
+        made.append(1)
+        env = gym.make(env_id)
+        return InterruptAt(env, at) if len(made) == 1 else env
+
+    return factory
+
+
+def _eval_rows(run: Path) -> list[list[str]]:
+    with open(run / "eval.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    return [[r[k] for k in r if k != "wall_s"] for r in rows]
+
+
+def _same_bits(a, b) -> bool:
+    return all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
+
+
+@pytest.mark.parametrize(
+    ("env_id", "stop_at", "total"), [("Pendulum-v1", 700, 1300), ("Hopper-v5", 650, 1200)]
+)
+def test_interrupted_and_resumed_equals_uninterrupted(
+    tmp_path, env_id: str, stop_at: int, total: int
+) -> None:
+    """Stop mid-episode (Ctrl-C), resume, and get the same bits and eval.csv as one straight run."""
+    config = tiny()
+    straight = td3.train(
+        lambda: gym.make(env_id), config, steps=total, seed=5, out=tmp_path / "straight", progress=False
+    )
+    first = td3.train(
+        _interrupting_factory(env_id, stop_at),
+        config,
+        steps=total,
+        seed=5,
+        out=tmp_path / "cut",
+        progress=False,
+    )
+    assert first.interrupted and first.steps == stop_at
+    assert json.loads((tmp_path / "cut" / "status.json").read_text())["status"] == "interrupted"
+    resumed = td3.resume(tmp_path / "cut", env=lambda: gym.make(env_id), progress=False)
+    assert resumed.steps == total and not resumed.interrupted
+    assert _same_bits(straight.state, resumed.state)
+    assert _eval_rows(tmp_path / "straight") == _eval_rows(tmp_path / "cut")
+    for name in ("episodes.csv",):
+        assert (tmp_path / "straight" / name).read_text() == (tmp_path / "cut" / name).read_text()
+
+
+def _snapshot(run: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(run)): p.read_bytes() for p in sorted(run.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("done") / "run"
+    td3.train("Pendulum-v1", tiny(), steps=600, seed=0, out=out, progress=False)
+    return out
+
+
+def _copy(run: Path, dest: Path) -> Path:
+    import shutil
+
+    shutil.copytree(run, dest)
+    return dest
+
+
+def _ckpt(run: Path) -> Path:
+    return run / "checkpoints" / json.loads((run / "checkpoints" / "latest").read_text())["dir"]
+
+
+def _truncate(path: Path) -> None:
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+def _garbage(path: Path) -> None:
+    path.write_bytes(b"not a checkpoint")
+
+
+def _pickled_object(path: Path) -> None:
+    arrays = dict(np.load(path))
+    arrays[next(iter(arrays))] = np.array([{"evil": 1}], dtype=object)
+    np.savez(path, **arrays)
+
+
+@pytest.mark.parametrize(
+    ("damage", "message"),
+    [
+        (lambda run: _truncate(_ckpt(run) / "state.npz"), r"state.npz is corrupt or truncated"),
+        (lambda run: _truncate(_ckpt(run) / "replay.npz"), r"replay.npz is corrupt or truncated"),
+        (lambda run: _pickled_object(_ckpt(run) / "state.npz"), r"state.npz is corrupt or truncated"),
+        (lambda run: _garbage(_ckpt(run) / "meta.json"), r"meta.json is missing or corrupt"),
+        (lambda run: _garbage(run / "checkpoints" / "latest"), r"latest is corrupt"),
+        (lambda run: _garbage(run / "config.json"), r"config.json is corrupt"),
+        (lambda run: (run / "checkpoints" / "latest").unlink(), r"no checkpoint in"),
+    ],
+    ids=["truncated-state", "truncated-replay", "object-array", "meta", "pointer", "config", "no-checkpoint"],
+)
+def test_bad_files_raise_one_line_and_change_nothing(finished_run, tmp_path, damage, message) -> None:
+    run = _copy(finished_run, tmp_path / "run")
+    damage(run)
+    before = _snapshot(run)
+    with pytest.raises((CheckpointError, RunDirError), match=message) as err:
+        td3.resume(run, steps=900, progress=False)
+    assert "\n" not in str(err.value)
+    assert _snapshot(run) == before
+
+
+def test_checkpoint_of_other_networks_or_spaces_is_refused(finished_run, tmp_path) -> None:
+    run = _copy(finished_run, tmp_path / "run")
+    record = json.loads((run / "config.json").read_text())
+    record["config"]["hidden_sizes"] = [16, 16]
+    (run / "config.json").write_text(json.dumps(record))
+    with pytest.raises(CheckpointError, match="does not match this run's networks"):
+        td3.resume(run, steps=900, progress=False)
+    with pytest.raises(CheckpointError, match="spaces .* do not match the run's"):
+        td3.resume(_copy(finished_run, tmp_path / "run2"), steps=900, env="MountainCarContinuous-v0")
+    with pytest.raises(RunDirError, match="does not exist"):
+        td3.resume(tmp_path / "missing")
+
+
+def test_load_gives_a_policy_in_env_units(finished_run) -> None:
+    loaded = td3.load(finished_run)
+    assert loaded.step == 600 and loaded.config == tiny()
+    action = loaded.policy(np.zeros(3, np.float32))
+    assert action.shape == (1,) and -2.0 <= action[0] <= 2.0
+    assert loaded.policy(np.zeros((5, 3), np.float32)).shape == (5, 1)
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-c", "from td3.cli import main; main()", *args]
+
+
+def test_kill_9_loses_at_most_the_steps_since_the_last_checkpoint(tmp_path) -> None:
+    out = tmp_path / "run"
+    args = ["train", "Pendulum-v1", "--steps", "2400", "--seed", "2", "--out", str(out), "--quiet"]
+    sets = ["hidden_sizes=32,32", "start_steps=300", "batch_size=64", "eval_every=400", "eval_episodes=2"]
+    args += [x for s in [*sets, "checkpoint_every=500"] for x in ("--set", s)]
+    env = dict(os.environ)
+    proc = subprocess.Popen(_cli(*args), env=env)
+    pointer = out / "checkpoints" / "latest"
+    deadline = time.time() + 240
+    while not pointer.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    time.sleep(np.random.default_rng().uniform(0.0, 1.5))  # a random moment after the first checkpoint
+    proc.kill()
+    proc.wait()
+    saved = json.loads(pointer.read_text())["dir"]
+    resumed = subprocess.run(
+        _cli("train", "--resume", str(out), "--quiet"), env=env, capture_output=True, text=True
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    assert json.loads((out / "status.json").read_text())["status"] == "complete"
+    steps = [row[0] for row in _eval_rows(out)]
+    assert steps == ["0", "400", "800", "1200", "1600", "2000", "2400"], (saved, steps)
+    # The resumed run equals one that was never killed.
+    straight = td3.train("Pendulum-v1", tiny(), steps=2400, seed=2, out=tmp_path / "straight", progress=False)
+    np.testing.assert_array_equal(
+        np.concatenate([np.ravel(x) for x in jax.tree.leaves(straight.state.actor)]),
+        np.concatenate([np.ravel(x) for x in jax.tree.leaves(td3.load(out).policy.actor)]),
+    )
+    assert _eval_rows(out) == _eval_rows(tmp_path / "straight")
