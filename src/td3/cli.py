@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import os
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -53,6 +54,12 @@ def train(
     ] = None,
     steps: Annotated[int | None, typer.Option(help="env steps in total [default: 1000000]")] = None,
     seed: Annotated[int, typer.Option(help="seed of networks, exploration, replay and envs")] = 0,
+    seeds: Annotated[
+        str | None,
+        typer.Option(help="several seeds at once, e.g. 0-3 or 0,1,5: one process per core, one run dir each"),
+    ] = None,
+    jobs: Annotated[int, typer.Option(help="most seeds running at once with --seeds", min=1)] = os.cpu_count()
+    or 1,
     preset: Annotated[str, typer.Option(help=f"settings to start from: {', '.join(PRESETS)}")] = "fujimoto",
     set_: Annotated[
         list[str] | None, typer.Option("--set", help="override a config field, field=value (repeatable)")
@@ -78,6 +85,9 @@ def train(
             if env_id is None:
                 raise_usage("give an ENV_ID to train on (e.g. td3 train Pendulum-v1), or --resume DIR")
             config = make_preset(preset, env_id, **parse_overrides(set_ or []))
+            if seeds is not None:
+                failed = _train_seeds(env_id, seeds, steps, preset, set_ or [], out, jobs, quiet)
+                raise typer.Exit(1 if failed else 0)
             result = train_run(
                 env_id,
                 config,
@@ -94,6 +104,34 @@ def train(
             f"final eval return {result.eval_returns.mean():.1f} +- {result.eval_returns.std():.1f} "
             f"over {result.eval_returns.size} episodes; run directory: {result.run_dir}"
         )
+
+
+def _train_seeds(
+    env_id: str,
+    seeds: str,
+    steps: int | None,
+    preset: str,
+    sets: list[str],
+    out: Path | None,
+    jobs: int,
+    quiet: bool,
+) -> int:
+    """Start one ``td3 train`` per seed (validated here first, so bad input fails once, up front)."""
+    from td3.envs import make_env
+    from td3.parallel import parse_seeds, run_parallel
+    from td3.rundir import default_run_dir
+
+    make_env(env_id).close()
+    job_list = []
+    for s in parse_seeds(seeds):
+        run_dir = out / f"s{s}" if out is not None else default_run_dir(env_id, preset, s)
+        if run_dir.exists() and any(run_dir.iterdir()):
+            raise_usage(f"{run_dir} already holds files; resume it with --resume or choose another --out")
+        args = [env_id, "--seed", str(s), "--preset", preset, "--out", str(run_dir)]
+        args += ["--steps", str(steps)] if steps is not None else []
+        args += [x for pair in sets for x in ("--set", pair)]
+        job_list.append((f"s{s}", run_dir, args))
+    return run_parallel(job_list, max_procs=jobs, show=not quiet)
 
 
 def raise_usage(message: str) -> None:

@@ -374,6 +374,7 @@ class _Run:
                 tick_t, tick_step = now, t
                 logger.scalars(t, {"perf/steps_per_s": rate, **_mean_metrics(metrics)})
                 metrics.clear()
+                rundir.set_status(self.run_dir, "running", t)
             if t % c.eval_every == 0 or t == steps:
                 last_returns = evaluation(t)
             bar.advance(t)
