@@ -18,9 +18,8 @@ def _sets(*pairs: str) -> list[str]:
 
 def test_train_writes_the_run_directory(tmp_path) -> None:
     out = tmp_path / "run"
-    result = runner.invoke(
-        app, ["train", "Pendulum-v1", "--steps", "600", "--seed", "3", "--out", str(out)] + _sets(*TINY)
-    )
+    args = ["train", "Pendulum-v1", "--steps", "600", "--seed", "3", "--out", str(out), "--no-video"]
+    result = runner.invoke(app, args + _sets(*TINY))
     assert result.exit_code == 0, result.output
     assert "final eval return" in result.output and "step 600/600" in result.output
     with open(out / "eval.csv", newline="") as f:
@@ -34,12 +33,16 @@ def test_train_writes_the_run_directory(tmp_path) -> None:
     assert record["preset"] == "fujimoto" and record["config"]["hidden_sizes"] == [16, 16]
     assert record["config"]["tau"] == 0.005  # untouched fields keep the preset's value
     assert list((out / "tb").glob("events.out.tfevents.*"))
+    assert (out / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
     evaluated = runner.invoke(app, ["eval", str(out), "--episodes", "3"])
     assert evaluated.exit_code == 0, evaluated.output
     assert evaluated.output.count("episode ") == 3 and "checkpoint step 600" in evaluated.output
 
-    extended = runner.invoke(app, ["train", "--resume", str(out), "--steps", "800", "--quiet"])
+    plotted = runner.invoke(app, ["plot", str(out), "--out", str(tmp_path / "c.png"), "--ref", "-200"])
+    assert plotted.exit_code == 0 and (tmp_path / "c.png").stat().st_size > 10_000, plotted.output
+
+    extended = runner.invoke(app, ["train", "--resume", str(out), "--steps", "800", "--quiet", "--no-video"])
     assert extended.exit_code == 0, extended.output
     with open(out / "eval.csv", newline="") as f:
         assert [r["step"] for r in csv.DictReader(f)] == ["0", "250", "500", "600", "750", "800"]
@@ -71,6 +74,8 @@ def test_help_documents_every_field_with_its_default() -> None:
         ),
         (["train", "--resume", "no/such/dir"], "run directory no/such/dir does not exist"),
         (["eval", "no/such/dir"], "run directory no/such/dir does not exist"),
+        (["video", "no/such/dir"], "does not exist"),
+        (["plot", "no/such/dir"], "no/such/dir"),
         (["train"], "give an ENV_ID"),
     ],
 )

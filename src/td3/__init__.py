@@ -1,7 +1,15 @@
 """td3: TD3 (Fujimoto et al. 2018) for Gymnasium continuous control, in JAX."""
 
 from td3.config import PRESETS, TD3Config, preset
-from td3.errors import CheckpointError, ConfigError, EnvError, NonFiniteError, RunDirError, TD3Error
+from td3.errors import (
+    CheckpointError,
+    ConfigError,
+    EnvError,
+    NonFiniteError,
+    RenderError,
+    RunDirError,
+    TD3Error,
+)
 from td3.loop import TrainResult, resume, train
 from td3.policy import Policy, load
 
@@ -14,6 +22,7 @@ __all__ = [
     "EnvError",
     "NonFiniteError",
     "Policy",
+    "RenderError",
     "RunDirError",
     "TD3Config",
     "TD3Error",

@@ -69,8 +69,14 @@ def train(
     ] = None,
     resume: Annotated[Path | None, typer.Option(help="continue the run in this directory")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress output")] = False,
+    video: Annotated[
+        bool, typer.Option(help="at the end, render one episode of the trained agent to DIR/video.mp4")
+    ] = True,
 ) -> None:
-    """Train TD3 on ENV_ID, writing config.json, eval.csv, episodes.csv, TensorBoard and checkpoints."""
+    """Train TD3 on ENV_ID, writing config.json, eval.csv, episodes.csv, TensorBoard and checkpoints.
+
+    At the end the run directory also gets curve.png (the learning curve) and video.mp4.
+    """
     from td3.config import parse_overrides
     from td3.config import preset as make_preset
     from td3.loop import resume as resume_run
@@ -104,6 +110,24 @@ def train(
             f"final eval return {result.eval_returns.mean():.1f} +- {result.eval_returns.std():.1f} "
             f"over {result.eval_returns.size} episodes; run directory: {result.run_dir}"
         )
+    _finish(result.run_dir, video=video, quiet=quiet)
+
+
+def _finish(run_dir: Path, video: bool, quiet: bool) -> None:
+    """The learning curve and a video of the finished run; a rendering problem is reported, not fatal."""
+    from td3.plot import plot_runs
+    from td3.video import record_video
+
+    try:
+        path = plot_runs([run_dir], run_dir / "curve.png")
+        if not quiet:
+            typer.echo(f"learning curve: {path}")
+        if video:
+            if not quiet:
+                typer.echo("rendering one episode to video.mp4 (td3 video DIR for more; --no-video skips)")
+            record_video(run_dir, run_dir / "video.mp4", width=480, height=360, quiet=quiet)
+    except TD3Error as err:
+        typer.echo(f"td3: note: {err}", err=True)
 
 
 def _train_seeds(
@@ -156,6 +180,45 @@ def eval_(
     for i, (ret, length) in enumerate(zip(returns, lengths, strict=True)):
         typer.echo(f"episode {i}: return {ret:.2f} (length {length})")
     typer.echo(f"checkpoint step {step}: mean {returns.mean():.2f} std {returns.std():.2f} over {episodes}")
+
+
+@app.command()
+def video(
+    run_dir: Annotated[Path, typer.Argument(help="a run directory written by td3 train")],
+    out: Annotated[Path | None, typer.Option(help="MP4 file to write [default: RUN_DIR/video.mp4]")] = None,
+    episodes: Annotated[int, typer.Option(help="episodes to record, one after the other", min=1)] = 1,
+    width: Annotated[int, typer.Option(help="frame width in pixels (even)", min=16)] = 640,
+    height: Annotated[int, typer.Option(help="frame height in pixels (even)", min=16)] = 480,
+    seed: Annotated[int, typer.Option(help="reset seed of the first episode; episode i uses seed+i")] = 1000,
+    max_steps: Annotated[int | None, typer.Option(help="cap on env steps shown per episode", min=1)] = None,
+) -> None:
+    """Render the trained agent's deterministic episodes to an MP4 (headless: OSMesa on Linux)."""
+    from td3.video import record_video
+
+    with _user_errors():
+        record_video(
+            run_dir, out, episodes=episodes, width=width, height=height, seed=seed, max_steps=max_steps
+        )
+
+
+@app.command()
+def plot(
+    run_dirs: Annotated[
+        list[Path], typer.Argument(help="run directories; same env and preset form one line")
+    ],
+    out: Annotated[Path, typer.Option(help="PNG file to write")] = Path("curve.png"),
+    ref: Annotated[
+        float | None, typer.Option(help="draw a reference line at this return (e.g. the paper's)")
+    ] = None,
+    ref_label: Annotated[str, typer.Option(help="legend label of the reference line")] = "reference",
+    title: Annotated[str | None, typer.Option(help="plot title [default: the env names]")] = None,
+) -> None:
+    """Plot evaluation return against steps: mean over seeds with a band across them."""
+    from td3.plot import plot_runs
+
+    with _user_errors():
+        path = plot_runs(run_dirs, out, ref=ref, title=title, ref_label=ref_label)
+    typer.echo(f"wrote {path}")
 
 
 def main() -> None:

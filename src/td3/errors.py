@@ -24,3 +24,7 @@ class RunDirError(TD3Error, FileExistsError):
 
 class CheckpointError(TD3Error, ValueError):
     """A checkpoint that is corrupt, truncated, foreign, or does not match the run."""
+
+
+class RenderError(TD3Error, RuntimeError):
+    """An environment that cannot render frames (no offscreen OpenGL, missing renderer package)."""

@@ -1,0 +1,224 @@
+"""``plot_runs(DIRS, OUT)``: learning curves of run directories, one line per (env, preset), as a PNG.
+
+Runs that share env and preset are different seeds of one setting: their line is the mean over seeds
+at the evaluation steps all of them reached, with a band across seeds (min-max for 1-2 seeds, a 95%
+Student-t interval of the mean for 3 or more). The figure is drawn without pyplot, so it never
+touches the caller's matplotlib backend.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from td3 import rundir
+from td3.errors import RunDirError
+
+# Two-sided 95% Student-t quantiles t_{0.975, df}, df = 1..30.
+_T975 = (
+    12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228,
+    2.201, 2.179, 2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086,
+    2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042,
+)  # fmt: skip
+
+
+def t975(df: int) -> float:
+    """The 97.5% quantile of Student's t with ``df`` degrees of freedom (table, then a series)."""
+    if df < 1:
+        raise ValueError(f"df must be >= 1, got {df}")
+    if df <= len(_T975):
+        return _T975[df - 1]
+    z = 1.959964  # Cornish-Fisher expansion around the normal quantile; error < 1e-4 for df > 30
+    return z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
+
+
+@dataclass
+class Run:
+    """One run directory's evaluation curve."""
+
+    path: Path
+    env_name: str
+    preset: str
+    seed: int
+    steps: np.ndarray
+    returns: np.ndarray
+    episodes: set[int]
+
+
+def read_run(path: str | Path) -> Run:
+    """config.json and eval.csv of a run directory; RunDirError (one line) when either is unusable."""
+    path = Path(path)
+    record = rundir.read_config(path)
+    missing = [k for k in ("env_name", "preset", "seed") if k not in record]
+    if missing:
+        raise RunDirError(f"{path / 'config.json'} lacks {', '.join(missing)}; it is not a td3 run config")
+    file = path / "eval.csv"
+    if not file.is_file():
+        raise RunDirError(f"{path} has no eval.csv; the run has not been evaluated yet (or is not a td3 run)")
+    with open(file, newline="") as f:
+        reader = csv.DictReader(f)
+        if reader.fieldnames is None or not {"step", "return_mean"} <= set(reader.fieldnames):
+            raise RunDirError(f"{file} is empty or lacks the step and return_mean columns")
+        rows = list(reader)
+    if not rows:
+        raise RunDirError(f"{file} holds no evaluations yet; plot the run after its first evaluation")
+    steps, returns, episodes = [], [], set()
+    for i, row in enumerate(rows, start=2):
+        try:
+            steps.append(int(row["step"]))
+            returns.append(float(row["return_mean"]))
+            if row.get("episodes"):
+                episodes.add(int(row["episodes"]))
+        except (TypeError, ValueError):
+            raise RunDirError(f"{file} line {i} is not a valid evaluation row: {row}") from None
+    order = np.argsort(steps, kind="stable")
+    return Run(
+        path=path,
+        env_name=str(record["env_name"]),
+        preset=str(record["preset"]),
+        seed=int(record["seed"]),
+        steps=np.asarray(steps, np.int64)[order],
+        returns=np.asarray(returns, np.float64)[order],
+        episodes=episodes,
+    )
+
+
+@dataclass
+class Curve:
+    """One line of the plot: the runs of one (env, preset) on their common steps."""
+
+    env_name: str
+    preset: str
+    seeds: list[int]
+    steps: np.ndarray
+    mean: np.ndarray
+    low: np.ndarray
+    high: np.ndarray
+    band: str  # what the shaded band is, for the legend ("" when there is none)
+
+
+def curve(runs: Sequence[Run]) -> Curve:
+    """Mean over runs at the steps every run evaluated, with a min-max (n <= 2) or 95% t band (n >= 3)."""
+    first = runs[0]
+    common = first.steps
+    for run in runs[1:]:
+        common = np.intersect1d(common, run.steps)
+    if common.size == 0:
+        dirs = ", ".join(str(r.path) for r in runs)
+        raise RunDirError(
+            f"runs of {first.env_name} ({first.preset}) share no evaluation step ({dirs}); "
+            "give them the same eval_every"
+        )
+    # The last row for a step wins (a resumed run may have re-evaluated it).
+    table = np.stack([r.returns[np.searchsorted(r.steps, common, side="right") - 1] for r in runs])
+    mean = table.mean(axis=0)
+    n = len(runs)
+    if n == 1:
+        low, high, band = mean, mean, ""
+    elif n == 2:
+        low, high, band = table.min(axis=0), table.max(axis=0), "band: min-max"
+    else:
+        half = t975(n - 1) * table.std(axis=0, ddof=1) / math.sqrt(n)
+        low, high, band = mean - half, mean + half, "band: 95% t-interval of the mean"
+    return Curve(first.env_name, first.preset, [r.seed for r in runs], common, mean, low, high, band)
+
+
+def format_steps(x: float, _pos: object = None) -> str:
+    """Axis label for an env step count: 0, 500, 20k, 100k, 1.5M."""
+    for scale, suffix in ((1e9, "G"), (1e6, "M"), (1e3, "k")):
+        if abs(x) >= scale:
+            return f"{x / scale:.3g}{suffix}"
+    return f"{x:.3g}" if x != int(x) else str(int(x))
+
+
+def plot_runs(
+    run_dirs: Sequence[str | Path],
+    out_path: str | Path,
+    ref: float | None = None,
+    title: str | None = None,
+    ref_label: str = "reference",
+) -> Path:
+    """Plot the evaluation curves of ``run_dirs`` into the PNG ``out_path`` (written atomically).
+
+    Runs with the same env and preset become one line (mean over seeds, shaded band across seeds).
+    ``ref`` draws a dashed horizontal line labelled ``ref_label`` and its value (e.g. a paper's score).
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.ticker import FuncFormatter
+
+    if isinstance(run_dirs, (str, Path)):
+        run_dirs = [run_dirs]
+    if not run_dirs:
+        raise RunDirError("no run directories given to plot")
+    runs: list[Run] = []
+    seen: set[Path] = set()
+    for d in run_dirs:
+        resolved = Path(d).resolve()
+        if resolved not in seen:
+            seen.add(resolved)
+            runs.append(read_run(d))
+    groups: dict[tuple[str, str], list[Run]] = {}
+    for run in runs:
+        groups.setdefault((run.env_name, run.preset), []).append(run)
+    curves = [curve(g) for g in groups.values()]
+
+    fig = Figure(figsize=(8, 5), dpi=150, layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    colors = [f"C{i % 10}" for i in range(len(curves))]
+    envs = {c.env_name for c in curves}
+    for c, color in zip(curves, colors, strict=True):
+        n = len(c.seeds)
+        name = c.preset if len(envs) == 1 else f"{c.env_name} {c.preset}"
+        label = f"{name}: {'1 seed' if n == 1 else f'mean of {n} seeds'}"
+        if c.band:
+            label += f" ({c.band})"
+        marker = "o" if c.steps.size <= 25 else None
+        ax.plot(c.steps, c.mean, color=color, lw=2, marker=marker, ms=4, label=label)
+        if c.band:
+            ax.fill_between(c.steps, c.low, c.high, color=color, alpha=0.2, lw=0)
+    if ref is not None:
+        ax.axhline(ref, color="0.3", ls="--", lw=1.5, label=f"{ref_label}: {ref:g}")
+        ax.annotate(
+            f"{ref:g}",
+            xy=(1.0, ref),
+            xycoords=("axes fraction", "data"),
+            xytext=(-4, 4),
+            textcoords="offset points",
+            ha="right",
+            va="bottom",
+            color="0.3",
+            fontsize=10,
+        )
+
+    counts = sorted({e for r in runs for e in r.episodes})
+    if counts:
+        n_eps = str(counts[0]) if len(counts) == 1 else f"{counts[0]}-{counts[-1]}"
+        ylabel = f"evaluation return (deterministic, mean of {n_eps} episodes)"
+    else:
+        ylabel = "evaluation return (deterministic)"
+    ax.set_xlabel("environment steps", fontsize=12)
+    ax.set_ylabel(ylabel, fontsize=11)
+    ax.xaxis.set_major_formatter(FuncFormatter(format_steps))
+    ax.tick_params(labelsize=10)
+    ax.set_xlim(left=0)
+    ax.grid(True, alpha=0.35)
+    ax.legend(loc="best", fontsize=9, framealpha=0.9)
+    ax.set_title(title if title is not None else " / ".join(sorted(envs)), fontsize=13)
+
+    out = Path(out_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.stem}.tmp{os.getpid()}.png")
+    try:
+        fig.savefig(tmp, format="png")
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return out

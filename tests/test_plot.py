@@ -1,0 +1,140 @@
+"""plot_runs on fake run directories: grouping by (env, preset), bands, the PNG, and bad input."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import matplotlib.image as mpimg
+import numpy as np
+import pytest
+
+from td3.errors import RunDirError
+from td3.plot import curve, format_steps, plot_runs, read_run, t975
+from td3.rundir import RUN_FORMAT
+
+STEPS = [5000 * i for i in range(1, 41)]  # 5k .. 200k
+
+
+def fake_run(
+    root: Path,
+    name: str,
+    seed: int,
+    env: str = "HalfCheetah-v5",
+    preset: str = "fujimoto",
+    steps: list[int] = STEPS,
+    scale: float = 1.0,
+    episodes: int = 10,
+) -> Path:
+    """A run directory with config.json and eval.csv; returns rise like a learning curve."""
+    d = root / name
+    d.mkdir(parents=True)
+    record = {"format": RUN_FORMAT, "env_id": env, "env_name": env, "preset": preset, "seed": seed}
+    (d / "config.json").write_text(json.dumps(record))
+    rng = np.random.default_rng(seed)
+    with open(d / "eval.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["step", "return_mean", "return_std", "return_min", "return_max", "episodes", "wall_s"])
+        for s in steps:
+            ret = scale * 9000 * (1 - math.exp(-s / 60000)) + rng.normal(0, 300)
+            w.writerow([s, f"{ret:.6g}", 50, ret - 100, ret + 100, episodes, s / 100])
+    return d
+
+
+def png_shape(path: Path) -> tuple[int, ...]:
+    return mpimg.imread(path).shape
+
+
+def test_one_seed_and_three_seeds(tmp_path: Path) -> None:
+    one = [fake_run(tmp_path, "paper_s0", 0, preset="paper", scale=0.8)]
+    three = [fake_run(tmp_path, f"fuji_s{s}", s) for s in (0, 1, 2)]
+    out = plot_runs(one + three, tmp_path / "plots" / "curves.png", ref=9636.95, title="HalfCheetah-v5")
+    assert out == tmp_path / "plots" / "curves.png" and out.is_file()
+    assert png_shape(out)[:2] == (750, 1200)  # 8x5 in at 150 dpi
+    assert not list(out.parent.glob(".*tmp*")), "the temp file must be renamed away"
+
+    # one line alone, no title, no reference
+    out1 = plot_runs(one, tmp_path / "one.png")
+    assert png_shape(out1)[:2] == (750, 1200)
+
+
+def test_curve_statistics(tmp_path: Path) -> None:
+    runs = [read_run(fake_run(tmp_path, f"s{s}", s)) for s in (0, 1, 2)]
+    c = curve(runs)
+    table = np.stack([r.returns for r in runs])
+    np.testing.assert_allclose(c.mean, table.mean(axis=0))
+    half = 4.303 * table.std(axis=0, ddof=1) / math.sqrt(3)
+    np.testing.assert_allclose(c.high - c.mean, half, rtol=1e-9)
+    assert "95%" in c.band and c.seeds == [0, 1, 2]
+
+    two = curve(runs[:2])
+    np.testing.assert_allclose(two.low, table[:2].min(axis=0))
+    np.testing.assert_allclose(two.high, table[:2].max(axis=0))
+    assert "min-max" in two.band
+
+    single = curve(runs[:1])
+    assert single.band == "" and np.array_equal(single.low, single.mean)
+
+
+def test_common_steps_only(tmp_path: Path) -> None:
+    short = read_run(fake_run(tmp_path, "short", 0, steps=STEPS[:10]))
+    full = read_run(fake_run(tmp_path, "full", 1))
+    c = curve([short, full])
+    assert c.steps.tolist() == STEPS[:10]
+
+
+def test_t975_matches_scipy() -> None:
+    stats = pytest.importorskip("scipy.stats")
+    for df in (1, 2, 5, 29, 30, 31, 50, 200):
+        assert t975(df) == pytest.approx(stats.t.ppf(0.975, df), abs=2e-3)
+
+
+def test_format_steps() -> None:
+    assert [format_steps(x) for x in (0, 500, 20_000, 100_000, 1_000_000, 1_500_000)] == [
+        "0",
+        "500",
+        "20k",
+        "100k",
+        "1M",
+        "1.5M",
+    ]
+
+
+def raises_one_line(match: str, dirs: list[Path], out: Path) -> None:
+    with pytest.raises(RunDirError, match=match) as info:
+        plot_runs(dirs, out)
+    assert "\n" not in str(info.value)
+
+
+def test_bad_input(tmp_path: Path) -> None:
+    out = tmp_path / "x.png"
+    raises_one_line("does not exist", [tmp_path / "nope"], out)
+    raises_one_line("no run directories", [], out)
+
+    no_config = tmp_path / "no_config"
+    no_config.mkdir()
+    raises_one_line("no config.json", [no_config], out)
+
+    no_csv = fake_run(tmp_path, "no_csv", 0)
+    (no_csv / "eval.csv").unlink()
+    raises_one_line("has no eval.csv", [no_csv], out)
+
+    header_only = fake_run(tmp_path, "header_only", 0, steps=[])
+    raises_one_line("holds no evaluations yet", [header_only], out)
+
+    zero_bytes = fake_run(tmp_path, "zero_bytes", 0)
+    (zero_bytes / "eval.csv").write_text("")
+    raises_one_line("is empty", [zero_bytes], out)
+
+    garbage = fake_run(tmp_path, "garbage", 0)
+    with open(garbage / "eval.csv", "a") as f:
+        f.write("oops,notanumber,1,1,1,10,1\n")
+    raises_one_line("line 42 is not a valid", [garbage], out)
+
+    disjoint_a = fake_run(tmp_path, "disjoint_a", 0, steps=[1000, 2000])
+    disjoint_b = fake_run(tmp_path, "disjoint_b", 1, steps=[1500, 2500])
+    raises_one_line("share no evaluation step", [disjoint_a, disjoint_b], out)
+
+    assert not out.exists()
