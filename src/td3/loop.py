@@ -35,12 +35,21 @@ from td3.evaluate import evaluate
 from td3.logs import Progress, RunLogger
 from td3.policy import Policy
 from td3.replay import ReplayBuffer
-from td3.update import TD3, TrainState
+from td3.update import TD3, Batch, TrainState
 
 # Jitted once per (config, space sizes): TD3 is a frozen, hashable dataclass, so runs with equal settings
 # in one process (seeds, resumes, tests) share the compiled update.
-_update = jax.jit(TD3.update, static_argnums=0, donate_argnums=1)
 _act = jax.jit(TD3.act, static_argnums=0)
+
+
+@functools.partial(jax.jit, static_argnums=0, donate_argnums=1)
+def _update_and_act(
+    agent: TD3, state: TrainState, batch: Batch, obs: jax.Array
+) -> tuple[TrainState, dict[str, jax.Array], jax.Array]:
+    """One update (steps 4-15), then pi(s) for the next env step with the updated actor: one dispatch."""
+    state, metrics = agent.update(state, batch)
+    return state, metrics, agent.act(state.actor, obs)
+
 
 EVAL_SEED_OFFSET = 100  # the eval env is seeded seed + 100, as in the authors' code
 MAX_PARALLEL_EVAL_ENVS = 10
@@ -210,7 +219,7 @@ class _Run:
         self.high = np.asarray(spaces["action_high"], np.float32)
         n_eval = min(config.eval_episodes, MAX_PARALLEL_EVAL_ENVS)
         self.eval_envs = [_eval_env(env_like) for _ in range(n_eval)]
-        self._update = functools.partial(_update, self.agent)
+        self._update_and_act = functools.partial(_update_and_act, self.agent)
         self._act = functools.partial(_act, self.agent)
 
     # -- state -------------------------------------------------------------------------------
@@ -341,24 +350,24 @@ class _Run:
         if carry.t == 0:
             last_returns = evaluation(0)
         rng, buffer = carry.rng, carry.buffer
+        updates = int(carry.state.step)  # host mirror of state.step: no device sync per step
+        ahead: jax.Array | None = None  # pi(s) for the current obs, computed before the last update ran
         while carry.t < steps:
             t, episode = carry.t, carry.episode
             if t < c.start_steps:
                 action = rng.uniform(-1.0, 1.0, act_dim).astype(np.float32)
             else:
-                mean = np.asarray(self._act(carry.state.actor, episode.obs))
+                mean = ahead if ahead is not None else self._act(carry.state.actor, episode.obs)
                 noise = rng.normal(0.0, c.expl_noise, act_dim)
-                action = np.clip(mean + noise, -1.0, 1.0).astype(np.float32)
+                action = np.clip(np.asarray(mean) + noise, -1.0, 1.0).astype(np.float32)
+            ahead = None
             next_obs, reward, terminated, truncated, _ = self.env.step(action)
             next_obs, reward = np.asarray(next_obs, np.float32), float(reward)
             _check_finite(next_obs, reward, t + 1)
-            buffer.add(episode.obs, action, reward, next_obs, terminated)  # step 1
+            buffer.add(episode.obs, action, reward, next_obs, terminated, truncated)  # step 1
             episode.actions.append(action)
             episode.ret += reward
             episode.obs = next_obs
-            if t >= c.start_steps and len(buffer) >= c.batch_size:
-                carry.state, m = self._update(carry.state, buffer.sample(rng, c.batch_size))  # steps 4-15
-                metrics.append(m)
             carry.t = t = t + 1
             if terminated or truncated:
                 logger.episode(t, episode.ret, len(episode.actions))
@@ -368,6 +377,19 @@ class _Run:
                 obs = np.asarray(obs, np.float32)
                 _check_finite(obs, 0.0, t)
                 carry.episode = Episode(reset_seed, obs)
+            if t > c.start_steps and len(buffer) >= c.batch_size:
+                batch = buffer.sample(rng, c.batch_size)  # step 4
+                early = None
+                if (updates + 1) % c.policy_delay:
+                    # This update leaves the actor as it is (step 13 runs every policy_delay-th update), so
+                    # the next action is the same before and after it: dispatch it first, and the env steps
+                    # on the host while the update runs on the device.
+                    early = self._act(carry.state.actor, carry.episode.obs)
+                # Steps 4-15, dispatched asynchronously; also returns pi(s') with the updated actor.
+                carry.state, m, ahead = self._update_and_act(carry.state, batch, carry.episode.obs)
+                ahead = early if early is not None else ahead
+                updates += 1
+                metrics.append(m)
             if t % c.log_every == 0:
                 now = time.perf_counter()
                 rate = (t - tick_step) / (now - tick_t)

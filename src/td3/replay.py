@@ -1,8 +1,12 @@
 """The replay memory (step 1): a fixed-capacity ring buffer of transitions, on the host.
 
-Sampling is uniform over the stored transitions (step 4) through the caller's seeded numpy
-Generator. ``arrays()`` and ``ReplayBuffer.from_arrays`` give and take plain numpy arrays, so the
-checkpoint module can store the buffer without pickle.
+Each observation is stored once. Within an episode the next observation of transition i is the
+observation of transition i + 1, so ``obs`` is a ring of ``capacity + 1`` rows, one row per transition
+plus the pending next observation; only an episode's last transition (terminated or truncated) keeps
+its next observation apart, in a second ring ``final_obs``. A 1M-transition Ant-v5 buffer is
+therefore ~0.47 GB instead of ~0.87 GB. Sampling is uniform over stored transitions (step 4) with the
+caller's seeded numpy Generator; the sampled batch is exactly what a plain (s, a, r, s', d) buffer
+would return. ``arrays()`` / ``from_arrays`` give and take plain numpy arrays (no pickle).
 """
 
 from __future__ import annotations
@@ -11,21 +15,32 @@ import numpy as np
 
 from td3.update import Batch
 
-_FIELDS = ("obs", "action", "reward", "next_obs", "terminated")
+_ARRAYS = ("obs", "final_obs", "action", "reward", "terminated", "obs_row", "next_row")
+_COUNTERS = ("capacity", "pos", "size", "added", "finals")
 
 
 class ReplayBuffer:
-    """Ring buffer of (s, a, r, s', terminated); the oldest transition is overwritten when full."""
+    """Ring buffer of (s, a, r, s', terminated); the oldest transition is overwritten when full.
+
+    ``add`` must be called in episode order: unless the previous transition ended its episode, the
+    next ``obs`` is the previous ``next_obs`` (checked).
+    """
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int) -> None:
         self.capacity = capacity
-        self.obs = np.zeros((capacity, obs_dim), np.float32)
+        # np.zeros maps pages lazily: memory is touched only as rows are written.
+        self.obs = np.zeros((capacity + 1, obs_dim), np.float32)
+        self.final_obs = np.zeros((capacity, obs_dim), np.float32)
         self.action = np.zeros((capacity, act_dim), np.float32)
         self.reward = np.zeros((capacity,), np.float32)
-        self.next_obs = np.zeros((capacity, obs_dim), np.float32)
         self.terminated = np.zeros((capacity,), np.float32)
-        self.pos = 0  # where the next transition goes
+        self.obs_row = np.zeros((capacity,), np.int64)  # row of obs holding s
+        self.next_row = np.zeros((capacity,), np.int64)  # row of obs holding s', or -1 - row of final_obs
+        self.pos = 0  # ring index of the next transition
         self.size = 0  # transitions stored
+        self.added = 0  # transitions ever added (sets the obs ring's row)
+        self.finals = 0  # episode ends ever added (sets the final_obs ring's row)
+        self._episode_open = False
 
     def __len__(self) -> int:
         return self.size
@@ -37,44 +52,79 @@ class ReplayBuffer:
         reward: float,
         next_obs: np.ndarray,
         terminated: bool,
+        truncated: bool = False,
     ) -> None:
-        i = self.pos
-        self.obs[i] = obs
+        """Store one transition; ``terminated or truncated`` says it ends its episode."""
+        i, row = self.pos, self.added % (self.capacity + 1)
+        if self._episode_open:
+            if not np.array_equal(self.obs[row], obs):
+                raise ValueError("add() out of episode order: obs is not the previous transition's next_obs")
+        else:
+            self.obs[row] = obs
+        self.obs_row[i] = row
         self.action[i] = action
         self.reward[i] = reward
-        self.next_obs[i] = next_obs
         self.terminated[i] = float(terminated)
+        if terminated or truncated:
+            final = self.finals % self.capacity
+            self.final_obs[final] = next_obs
+            self.next_row[i] = -1 - final
+            self.finals += 1
+            self._episode_open = False
+        else:
+            nxt = (self.added + 1) % (self.capacity + 1)  # the row of the oldest obs, evicted with it
+            self.obs[nxt] = next_obs
+            self.next_row[i] = nxt
+            self._episode_open = True
+        self.added += 1
         self.pos = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
     def sample(self, rng: np.random.Generator, batch_size: int) -> Batch:
         """Step 4: a mini-batch drawn uniformly, with replacement, from what is stored."""
         idx = rng.integers(0, self.size, size=batch_size)
-        return Batch(*(getattr(self, name)[idx] for name in _FIELDS))
+        nxt = self.next_row[idx]
+        in_episode = (nxt >= 0)[:, None]
+        next_obs = np.where(in_episode, self.obs[np.maximum(nxt, 0)], self.final_obs[np.maximum(-1 - nxt, 0)])
+        return Batch(
+            self.obs[self.obs_row[idx]], self.action[idx], self.reward[idx], next_obs, self.terminated[idx]
+        )
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """The stored part of every array, plus the write position, for saving."""
-        out = {name: getattr(self, name)[: self.size] for name in _FIELDS}
-        out["pos"] = np.asarray(self.pos, np.int64)
-        out["capacity"] = np.asarray(self.capacity, np.int64)
+        """The written part of every array, and the counters, for saving."""
+        obs_rows = min(self.added + 1, self.capacity + 1)
+        out = {
+            "obs": self.obs[:obs_rows],
+            "final_obs": self.final_obs[: min(self.finals, self.capacity)],
+            **{name: getattr(self, name)[: self.size] for name in _ARRAYS[2:]},
+        }
+        out.update({name: np.asarray(getattr(self, name), np.int64) for name in _COUNTERS})
+        out["episode_open"] = np.asarray(self._episode_open)
         return out
 
     @classmethod
     def from_arrays(cls, data: dict[str, np.ndarray]) -> ReplayBuffer:
-        """Rebuild a buffer from ``arrays()``'s output; raises ValueError on inconsistent shapes."""
-        capacity = int(data["capacity"])
-        obs, action = data["obs"], data["action"]
-        size = obs.shape[0]
-        if obs.ndim != 2 or action.ndim != 2 or size > capacity:
-            raise ValueError("replay arrays have inconsistent shapes")
-        for name in _FIELDS:
-            if data[name].shape[0] != size:
-                raise ValueError(f"replay array {name!r} holds {data[name].shape[0]} rows, not {size}")
-        buf = cls(capacity, obs.shape[1], action.shape[1])
-        for name in _FIELDS:
-            getattr(buf, name)[:size] = data[name]
-        buf.size = size
-        buf.pos = int(data["pos"])
-        if not 0 <= buf.pos < capacity:
-            raise ValueError(f"replay write position {buf.pos} outside [0, {capacity})")
+        """Rebuild a buffer from ``arrays()``'s output; raises ValueError on anything inconsistent."""
+        try:
+            counters = {name: int(data[name]) for name in _COUNTERS}
+            obs, action = data["obs"], data["action"]
+            buf = cls(counters["capacity"], obs.shape[1], action.shape[1])
+            for name in _ARRAYS:
+                value = data[name]
+                if value.shape[1:] != getattr(buf, name).shape[1:] or len(value) > len(getattr(buf, name)):
+                    raise ValueError(f"replay array {name!r} has shape {value.shape}")
+                getattr(buf, name)[: len(value)] = value
+            episode_open = bool(data["episode_open"])
+        except KeyError as err:
+            raise ValueError(f"replay arrays lack {err}") from None
+        buf.pos, buf.size, buf.added, buf.finals = (counters[k] for k in ("pos", "size", "added", "finals"))
+        buf._episode_open = episode_open
+        n = buf.size
+        rows_ok = all(len(data[k]) == n for k in _ARRAYS[2:])
+        if not (rows_ok and 0 <= buf.pos < buf.capacity and n == min(buf.added, buf.capacity)):
+            raise ValueError("replay counters do not match its arrays")
+        if n and (buf.obs_row[:n].max() > buf.capacity or buf.next_row[:n].max() > buf.capacity):
+            raise ValueError("replay row indices out of range")
+        if n and -1 - buf.next_row[:n].min() >= buf.capacity:
+            raise ValueError("replay row indices out of range")
         return buf
