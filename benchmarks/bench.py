@@ -269,10 +269,13 @@ def worker_buffer() -> dict[str, Any]:
     before = rss_mb("VmRSS")
     buf = ReplayBuffer(BUFFER, ANT_OBS, ANT_ACT)
     rng = np.random.default_rng(0)
-    for name in ("obs", "action", "reward", "next_obs"):
-        rng.random(dtype=np.float32, out=getattr(buf, name))  # writes in place: no temporary copy
-    buf.terminated[:] = (rng.random(BUFFER) < 0.01).astype(np.float32)
-    buf.pos, buf.size = 0, BUFFER
+    # Filled through add() as training fills it: 1,000-step episodes (Ant-v5's time limit).
+    obs, action = rng.random(ANT_OBS, dtype=np.float32), rng.random(ANT_ACT, dtype=np.float32)
+    for i in range(BUFFER):
+        nxt = rng.random(ANT_OBS, dtype=np.float32)
+        end = (i + 1) % 1000 == 0
+        buf.add(obs, action, 0.0, nxt, False, end)
+        obs = rng.random(ANT_OBS, dtype=np.float32) if end else nxt
     filled = rss_mb("VmRSS")
     agent = TD3(td3.TD3Config(hidden_sizes=HIDDEN, batch_size=BATCH), ANT_OBS, ANT_ACT)
     state = agent.init(jax.random.PRNGKey(0))
@@ -280,7 +283,7 @@ def worker_buffer() -> dict[str, Any]:
     for _ in range(10):
         state, _ = update(state, buf.sample(rng, BATCH))
     jax.block_until_ready(state)
-    nbytes = sum(getattr(buf, n).nbytes for n in ("obs", "action", "reward", "next_obs", "terminated"))
+    nbytes = sum(a.nbytes for a in buf.arrays().values())  # the rows written
     return {
         "rss_before_mb": before,
         "rss_after_fill_mb": filled,

@@ -134,11 +134,29 @@ def _hms(seconds: float) -> str:
     return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
 
 
+def _summary_writer() -> type:
+    """tensorboardX's SummaryWriter, imported without torch.
+
+    tensorboardX imports torch when it is installed (+0.5 GB of RSS, measured); td3 logs only Python
+    floats, so unless the user's program already uses torch, it is hidden while tensorboardX loads.
+    """
+    if "torch" in sys.modules or "tensorboardX" in sys.modules:
+        from tensorboardX import SummaryWriter
+
+        return SummaryWriter
+    sys.modules["torch"] = None  # type: ignore[assignment]  # `import torch` now raises ImportError
+    try:
+        from tensorboardX import SummaryWriter
+    finally:
+        del sys.modules["torch"]
+    return SummaryWriter
+
+
 class RunLogger:
     """eval.csv, episodes.csv and TensorBoard scalars of one run directory."""
 
     def __init__(self, run_dir: Path, resume_step: int | None = None) -> None:
-        from tensorboardX import SummaryWriter
+        SummaryWriter = _summary_writer()  # noqa: N806 - a class
 
         if resume_step is not None:
             truncate_csv(run_dir / "eval.csv", resume_step)
