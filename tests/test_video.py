@@ -60,6 +60,12 @@ def episode_lengths(run: Path, episodes: int, seed: int, max_steps: int) -> list
     return lengths
 
 
+def decode_png(path: Path) -> np.ndarray:
+    import imageio.v2 as imageio
+
+    return np.asarray(imageio.imread(path))
+
+
 def test_video_frames(run_dir: Path, tmp_path: Path) -> None:
     out = tmp_path / "clips" / "cheetah.mp4"
     info = write_video(run_dir, out, episodes=EPISODES, width=W, height=H, seed=7, max_steps=MAX_STEPS)
@@ -81,6 +87,11 @@ def test_video_frames(run_dir: Path, tmp_path: Path) -> None:
     assert stds.min() > 10, f"blank frames: pixel std {stds.min():.1f}"
     first, last = frames[0].astype(np.float64), frames[MAX_STEPS].astype(np.float64)  # episode 0
     assert np.abs(first - last).mean() > 0.5, "the scene does not move"
+
+    from td3.video import frame_strip
+
+    strip = decode_png(frame_strip(out, tmp_path / "strip.png", frames=4))
+    assert strip.shape == (H, 4 * W, 3)  # four frames side by side
 
 
 def test_record_video_default_path_and_summary(run_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:

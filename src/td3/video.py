@@ -257,3 +257,22 @@ def record_video(
     if not quiet:
         print(info.summary(), flush=True)
     return info.path
+
+
+def frame_strip(video_path: str | Path, out_path: str | Path, frames: int = 6) -> Path:
+    """A PNG of ``frames`` evenly spaced frames of an MP4, side by side (for READMEs and reports)."""
+    import imageio.v2 as imageio
+
+    try:
+        video = imageio.mimread(str(video_path), memtest=False)
+    except (OSError, ValueError) as err:
+        raise RenderError(f"cannot read {video_path}: {err}") from None
+    if not video:
+        raise RenderError(f"{video_path} holds no frames")
+    picks = np.linspace(0, len(video) - 1, min(frames, len(video))).round().astype(int)
+    strip = np.concatenate([np.asarray(video[i])[..., :3] for i in picks], axis=1)
+    out = Path(out_path)
+    tmp = out.with_name(out.name + ".tmp.png")
+    imageio.imwrite(tmp, strip)
+    os.replace(tmp, out)
+    return out
