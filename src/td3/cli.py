@@ -191,14 +191,19 @@ def video(
     height: Annotated[int, typer.Option(help="frame height in pixels (even)", min=16)] = 480,
     seed: Annotated[int, typer.Option(help="reset seed of the first episode; episode i uses seed+i")] = 1000,
     max_steps: Annotated[int | None, typer.Option(help="cap on env steps shown per episode", min=1)] = None,
+    strip: Annotated[
+        Path | None, typer.Option(help="also write a PNG strip of 6 frames of the video")
+    ] = None,
 ) -> None:
     """Render the trained agent's deterministic episodes to an MP4 (headless: OSMesa on Linux)."""
-    from td3.video import record_video
+    from td3.video import frame_strip, record_video
 
     with _user_errors():
-        record_video(
+        path = record_video(
             run_dir, out, episodes=episodes, width=width, height=height, seed=seed, max_steps=max_steps
         )
+        if strip is not None:
+            typer.echo(f"wrote {frame_strip(path, strip)}")
 
 
 @app.command()
