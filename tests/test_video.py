@@ -155,3 +155,16 @@ def test_make_env_kwargs() -> None:
 def test_missing_run_dir(tmp_path: Path) -> None:
     with pytest.raises(td3.RunDirError, match="does not exist"):
         record_video(tmp_path / "nope")
+
+
+def test_video_command_with_strip(run_dir: Path, tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from td3.cli import app
+
+    out, strip = tmp_path / "v.mp4", tmp_path / "s.png"
+    args = ["video", str(run_dir), "--width", "160", "--height", "120", "--max-steps", "9"]
+    result = CliRunner().invoke(app, [*args, "--out", str(out), "--strip", str(strip)])
+    assert result.exit_code == 0, result.output
+    assert decode(out).shape == (10, 120, 160, 3)
+    assert decode_png(strip).shape == (120, 6 * 160, 3)
