@@ -123,11 +123,29 @@ def _make_render_env(env_id: str, width: int, height: int) -> Any:
 
     with _rendering(env_id):
         try:
-            return make_env(env_id, render_mode="rgb_array", make_kwargs={"width": width, "height": height})
+            env = make_env(env_id, render_mode="rgb_array", make_kwargs={"width": width, "height": height})
         except TypeError as err:  # an env without width/height arguments (e.g. classic control)
             if "width" not in str(err) and "height" not in str(err):
                 raise
-            return make_env(env_id, render_mode="rgb_array")
+            env = make_env(env_id, render_mode="rgb_array")
+    _follow_the_body(env)
+    return env
+
+
+def _follow_the_body(env: Any) -> None:
+    """Make a MuJoCo env's camera track its root body, so a walking agent stays in the frame.
+
+    Ant-v5 and HalfCheetah-v5 ship a free camera that stays put while the agent walks out of view;
+    Hopper, Walker2d and Humanoid already name a body to track, which is kept.
+    """
+    renderer = getattr(env.unwrapped, "mujoco_renderer", None)
+    if renderer is None:
+        return
+    config = dict(renderer.default_cam_config or {})
+    config.setdefault("trackbodyid", 1)
+    config.setdefault("elevation", -20.0)
+    config["type"] = 1  # mujoco.mjtCamera.mjCAMERA_TRACKING
+    renderer.default_cam_config = config
 
 
 def write_video(
