@@ -282,7 +282,9 @@ def frame_strip(video_path: str | Path, out_path: str | Path, frames: int = 6) -
     import imageio.v2 as imageio
 
     try:
-        video = imageio.mimread(str(video_path), memtest=False)
+        with warnings.catch_warnings():  # ffmpeg starts by fork+exec; JAX warns about any fork
+            warnings.filterwarnings("ignore", r"os\.fork\(\) was called", RuntimeWarning)
+            video = imageio.mimread(str(video_path), memtest=False)
     except (OSError, ValueError) as err:
         raise RenderError(f"cannot read {video_path}: {err}") from None
     if not video:
