@@ -133,19 +133,19 @@ def _make_render_env(env_id: str, width: int, height: int) -> Any:
 
 
 def _follow_the_body(env: Any) -> None:
-    """Make a MuJoCo env's camera track its root body, so a walking agent stays in the frame.
+    """Render through the model's tracking camera, so a walking agent stays in the frame.
 
-    Ant-v5 and HalfCheetah-v5 ship a free camera that stays put while the agent walks out of view;
-    Hopper, Walker2d and Humanoid already name a body to track, which is kept.
+    Gymnasium's MuJoCo models (Ant, HalfCheetah, Hopper, Walker2d, Humanoid) define a camera named
+    "track" (mode trackcom); their default free camera stays put while the agent walks out of view.
     """
     renderer = getattr(env.unwrapped, "mujoco_renderer", None)
     if renderer is None:
         return
-    config = dict(renderer.default_cam_config or {})
-    config.setdefault("trackbodyid", 1)
-    config.setdefault("elevation", -20.0)
-    config["type"] = 1  # mujoco.mjtCamera.mjCAMERA_TRACKING
-    renderer.default_cam_config = config
+    import mujoco
+
+    camera = mujoco.mj_name2id(env.unwrapped.model, mujoco.mjtObj.mjOBJ_CAMERA, "track")
+    if camera >= 0:
+        renderer.camera_id = camera
 
 
 def write_video(
