@@ -85,11 +85,11 @@ def train(
     with _user_errors():
         if resume is not None:
             if env_id is not None or set_ or out is not None:
-                raise_usage("--resume continues a run as configured; drop ENV_ID, --set and --out")
+                _usage_error("--resume continues a run as configured; drop ENV_ID, --set and --out")
             result = resume_run(resume, steps=steps, progress=not quiet)
         else:
             if env_id is None:
-                raise_usage("give an ENV_ID to train on (e.g. td3 train Pendulum-v1), or --resume DIR")
+                _usage_error("give an ENV_ID to train on (e.g. td3 train Pendulum-v1), or --resume DIR")
             config = make_preset(preset, env_id, **parse_overrides(set_ or []))
             if seeds is not None:
                 failed = _train_seeds(env_id, seeds, steps, preset, set_ or [], out, jobs, quiet)
@@ -150,7 +150,7 @@ def _train_seeds(
     for s in parse_seeds(seeds):
         run_dir = out / f"s{s}" if out is not None else default_run_dir(env_id, preset, s)
         if run_dir.exists() and any(run_dir.iterdir()):
-            raise_usage(f"{run_dir} already holds files; resume it with --resume or choose another --out")
+            _usage_error(f"{run_dir} already holds files; resume it with --resume or choose another --out")
         args = [env_id, "--seed", str(s), "--preset", preset, "--out", str(run_dir)]
         args += ["--steps", str(steps)] if steps is not None else []
         args += [x for pair in sets for x in ("--set", pair)]
@@ -158,7 +158,7 @@ def _train_seeds(
     return run_parallel(job_list, max_procs=jobs, show=not quiet)
 
 
-def raise_usage(message: str) -> None:
+def _usage_error(message: str) -> None:
     from td3.errors import ConfigError
 
     raise ConfigError(message)

@@ -37,8 +37,8 @@ from td3.policy import Policy
 from td3.replay import ReplayBuffer
 from td3.update import TD3, Batch, TrainState
 
-# Jitted once per (config, space sizes): TD3 is a frozen, hashable dataclass, so runs with equal settings
-# in one process (seeds, resumes, tests) share the compiled update.
+# Jitted once per (config, space sizes): TD3 is a frozen, hashable dataclass passed as a static argument,
+# so runs with equal settings in one process (resumes, notebooks, tests) share the compiled functions.
 _act = jax.jit(TD3.act, static_argnums=0)
 
 
