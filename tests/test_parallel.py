@@ -1,0 +1,38 @@
+"""Several seeds at once: seed parsing, and `td3 train --seeds` writing one complete run per seed."""
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from td3.cli import app
+from td3.errors import ConfigError
+from td3.parallel import parse_seeds
+
+
+def test_parse_seeds() -> None:
+    assert parse_seeds("0-3") == [0, 1, 2, 3]
+    assert parse_seeds("0,2,5") == [0, 2, 5]
+    assert parse_seeds("0-1,7") == [0, 1, 7]
+    for bad in ("a-b", "1,1", "", "-2"):
+        with pytest.raises(ConfigError, match="--seeds"):
+            parse_seeds(bad)
+
+
+def test_train_seeds_in_parallel(tmp_path) -> None:
+    sets = ["hidden_sizes=16,16", "start_steps=100", "batch_size=32", "eval_every=200", "eval_episodes=1"]
+    args = ["train", "Pendulum-v1", "--seeds", "3-4", "--steps", "300", "--out", str(tmp_path), "--no-video"]
+    result = CliRunner().invoke(app, args + [x for s in sets for x in ("--set", s)])
+    assert result.exit_code == 0, result.output
+    for seed in (3, 4):
+        run = tmp_path / f"s{seed}"
+        assert json.loads((run / "status.json").read_text())["status"] == "complete"
+        assert json.loads((run / "config.json").read_text())["seed"] == seed
+        assert (run / "eval.csv").read_text().count("\n") == 4  # header + steps 0, 200, 300
+    returns = [
+        [line.split(",")[1] for line in (tmp_path / f"s{seed}" / "eval.csv").read_text().splitlines()[1:]]
+        for seed in (3, 4)
+    ]
+    assert returns[0] != returns[1]  # each process really ran its own seed
+    again = CliRunner().invoke(app, args)
+    assert again.exit_code == 2 and "already holds files" in again.output
