@@ -120,6 +120,13 @@ def test_nan_observation_stops_with_the_step(tmp_path) -> None:
     assert [r["step"] for r in _rows(out / "eval.csv")] == ["0", "100", "200"]  # what was written stays
 
 
+def test_inf_reward_stops_with_the_step(tmp_path) -> None:
+    with pytest.raises(NonFiniteError, match=r"NaN or inf reward \(inf\) at step 123"):
+        td3.train(
+            lambda: RecordingEnv(inf_reward_at=123), tiny(), steps=500, out=tmp_path / "r", progress=False
+        )
+
+
 @pytest.mark.parametrize("steps", [0, -5, 2.5])
 def test_bad_step_counts(tmp_path, steps) -> None:
     with pytest.raises(ConfigError, match="steps must be a positive integer"):

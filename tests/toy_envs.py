@@ -9,11 +9,19 @@ import numpy as np
 class RecordingEnv(gym.Env):
     """A 2-D point pushed by a 2-D action with asymmetric bounds; records every action it receives."""
 
-    def __init__(self, low=(-1.0, 0.0), high=(3.0, 0.5), nan_at: int | None = None, horizon: int = 20):
+    def __init__(
+        self,
+        low=(-1.0, 0.0),
+        high=(3.0, 0.5),
+        nan_at: int | None = None,
+        horizon: int = 20,
+        inf_reward_at=None,
+    ):
         self.action_space = gym.spaces.Box(np.asarray(low, np.float32), np.asarray(high, np.float32))
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float32)
         self.received: list[np.ndarray] = []
         self.nan_at, self.horizon, self.t, self.total = nan_at, horizon, 0, 0
+        self.inf_reward_at = inf_reward_at
         self.pos = np.zeros(2, np.float32)
 
     def reset(self, *, seed=None, options=None):
@@ -30,7 +38,8 @@ class RecordingEnv(gym.Env):
         obs = self.pos.copy()
         if self.nan_at is not None and self.total >= self.nan_at:
             obs[0] = np.nan
-        return obs, float(-np.sum(self.pos**2)), False, self.t >= self.horizon, {}
+        reward = np.inf if self.inf_reward_at is not None and self.total >= self.inf_reward_at else 0.0
+        return obs, float(reward - np.sum(self.pos**2)), False, self.t >= self.horizon, {}
 
 
 class SpaceEnv(gym.Env):
