@@ -125,6 +125,13 @@ def _garbage(path: Path) -> None:
     path.write_bytes(b"not a checkpoint")
 
 
+def _drop_state_group(run: Path) -> None:
+    meta_path = _ckpt(run) / "meta.json"
+    meta = json.loads(meta_path.read_text())
+    meta["groups"] = [g for g in meta["groups"] if g != "state"]
+    meta_path.write_text(json.dumps(meta))
+
+
 def _pickled_object(path: Path) -> None:
     arrays = dict(np.load(path))
     arrays[next(iter(arrays))] = np.array([{"evil": 1}], dtype=object)
@@ -141,8 +148,18 @@ def _pickled_object(path: Path) -> None:
         (lambda run: _garbage(run / "checkpoints" / "latest"), r"latest is corrupt"),
         (lambda run: _garbage(run / "config.json"), r"config.json is corrupt"),
         (lambda run: (run / "checkpoints" / "latest").unlink(), r"no checkpoint in"),
+        (_drop_state_group, r"holds no network state"),
     ],
-    ids=["truncated-state", "truncated-replay", "object-array", "meta", "pointer", "config", "no-checkpoint"],
+    ids=[
+        "truncated-state",
+        "truncated-replay",
+        "object-array",
+        "meta",
+        "pointer",
+        "config",
+        "no-checkpoint",
+        "no-state",
+    ],
 )
 def test_bad_files_raise_one_line_and_change_nothing(finished_run, tmp_path, damage, message) -> None:
     run = _copy(finished_run, tmp_path / "run")

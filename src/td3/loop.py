@@ -24,7 +24,6 @@ from typing import Any
 
 import gymnasium as gym
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from td3 import checkpoint, rundir
@@ -33,7 +32,7 @@ from td3.envs import EnvLike, env_name, make_env, space_info
 from td3.errors import CheckpointError, ConfigError, EnvError, NonFiniteError
 from td3.evaluate import evaluate
 from td3.logs import Progress, RunLogger
-from td3.policy import Policy
+from td3.policy import Policy, train_state_from
 from td3.replay import ReplayBuffer
 from td3.update import TD3, Batch, TrainState
 
@@ -198,9 +197,7 @@ def resume(
     target = steps if steps is not None else int(record["steps"])
     if target < meta["step"]:
         raise ConfigError(f"--steps {target} is below the checkpoint's step {meta['step']}")
-    if target != record["steps"]:
-        record["steps"] = target
-        rundir.write_json_atomic(run_dir / "config.json", record)
+    record["steps"] = target  # written to config.json only once the checkpoint has loaded
     return _Run(run_dir, record, config, train_env, env_like).run(target, (groups, meta), progress)
 
 
@@ -251,9 +248,7 @@ class _Run:
         checkpoint.save(self.run_dir / "checkpoints", carry.t, groups, meta)
 
     def _restore(self, groups: dict[str, dict[str, np.ndarray]], meta: dict[str, Any]) -> Carry:
-        template = self.agent.init(jax.random.PRNGKey(self.seed))
-        state = checkpoint.arrays_to_tree(template, groups["state"], "checkpoint state")
-        state = jax.tree.map(jnp.asarray, state)
+        state = train_state_from(self.agent, groups, self.run_dir)
         try:
             buffer = ReplayBuffer.from_arrays(groups["replay"])
             rng = np.random.default_rng()
@@ -292,6 +287,8 @@ class _Run:
 
     def run(self, steps: int, restored: Any, show: bool) -> TrainResult:
         carry = self._fresh() if restored is None else self._restore(*restored)
+        if restored is not None and rundir.read_config(self.run_dir)["steps"] != steps:
+            rundir.write_json_atomic(self.run_dir / "config.json", self.record)  # --steps extended the run
         logger = RunLogger(self.run_dir, resume_step=carry.t if restored is not None else None)
         bar = Progress(steps, carry.t, self.record["env_name"], enabled=show)
         bar.message(f"run directory: {self.run_dir}")

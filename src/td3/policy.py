@@ -8,12 +8,13 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from td3 import checkpoint, rundir
 from td3.config import TD3Config
 from td3.errors import CheckpointError
-from td3.update import TD3
+from td3.update import TD3, TrainState
 
 _act = jax.jit(TD3.act, static_argnums=0)
 
@@ -52,6 +53,15 @@ class Loaded:
     step: int
 
 
+def train_state_from(agent: TD3, groups: dict[str, dict[str, np.ndarray]], run_dir: Path) -> TrainState:
+    """The TrainState stored in a checkpoint's ``state`` group, checked against ``agent``'s networks."""
+    if "state" not in groups:
+        raise CheckpointError(f"checkpoint in {run_dir} holds no network state")
+    template = agent.init(jax.random.PRNGKey(0))
+    state = checkpoint.arrays_to_tree(template, groups["state"], "checkpoint state")
+    return jax.tree.map(jnp.asarray, state)
+
+
 def load(run_dir: str | Path) -> Loaded:
     """The trained policy of a run directory (from its latest checkpoint), without pickle."""
     run_dir = Path(run_dir)
@@ -60,9 +70,6 @@ def load(run_dir: str | Path) -> Loaded:
     config = TD3Config.from_dict(record["config"])
     spaces = record["spaces"]
     agent = TD3(config, spaces["obs_dim"], spaces["act_dim"])
-    template = agent.init(jax.random.PRNGKey(0))
-    if "state" not in groups:
-        raise CheckpointError(f"checkpoint in {run_dir} holds no network state")
-    state = checkpoint.arrays_to_tree(template, groups["state"], "checkpoint state")
+    state = train_state_from(agent, groups, run_dir)
     policy = Policy(agent, state.actor, spaces["action_low"], spaces["action_high"])
     return Loaded(policy, config, record, int(meta["step"]))
