@@ -169,7 +169,11 @@ class Phases:
 
 
 def worker_td3(
-    env_id: str, ph: Phases, seed: int, barrier: Callable[[], None] | None = None
+    env_id: str,
+    ph: Phases,
+    seed: int,
+    barrier: Callable[[], None] | None = None,
+    matmul_dtype: str = "float32",
 ) -> dict[str, Any]:
     """td3.train, unmodified, on a StepClock-wrapped env; returns the learning-phase window."""
     import td3
@@ -195,6 +199,7 @@ def worker_td3(
         eval_every=ph.total + 1,
         eval_episodes=1,
         checkpoint_every=0,
+        matmul_dtype=matmul_dtype,
     )
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="td3-bench-") as tmp:
@@ -299,7 +304,7 @@ def run_worker(args: argparse.Namespace) -> None:
     ph = Phases(args.start_steps, args.warmup, args.steps)
     if args.worker == "td3":
         barrier = file_barrier(args.barrier, args.parties, str(args.seed)) if args.barrier else None
-        result = worker_td3(args.env, ph, args.seed, barrier)
+        result = worker_td3(args.env, ph, args.seed, barrier, args.dtype or "float32")
     elif args.worker in PEERS:
         result = worker_peer(args.worker, args.env, ph, args.seed)
     else:
@@ -315,6 +320,7 @@ def spawned(
     cpu: int | None = None,
     single_thread: bool = False,
     barrier: tuple[str, int] | None = None,
+    dtype: str | None = None,
 ) -> Iterator[Callable[[], dict[str, Any]]]:
     """Start this script as a worker; yields ``wait()`` returning its result (or ``{"error": ...}``)."""
     fd, result = tempfile.mkstemp(prefix=f"bench-{kind}-", suffix=".json")
@@ -326,6 +332,8 @@ def spawned(
         cmd += ["--cpu", str(cpu)]
     if barrier is not None:
         cmd += ["--barrier", barrier[0], "--parties", str(barrier[1])]
+    if dtype is not None:
+        cmd += ["--dtype", dtype]
     env = dict(os.environ)
     if single_thread:
         env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + SINGLE_THREAD_XLA).strip()
@@ -386,14 +394,18 @@ def _timed(fn: Callable[[], Any], repeats: int = 3) -> list[float]:
     return out
 
 
-def bench_update(obs_dim: int, act_dim: int, n_updates: int, scan_len: int) -> dict[str, float]:
+def bench_update(
+    obs_dim: int, act_dim: int, n_updates: int, scan_len: int, dtype: str = "float32"
+) -> dict[str, float]:
     """Updates/s of td3's jitted update: device batch, host numpy batch, and lax.scan."""
     import jax
 
     import td3
     from td3.update import TD3, Batch
 
-    config = td3.TD3Config(hidden_sizes=HIDDEN, batch_size=BATCH, policy_delay=POLICY_DELAY)
+    config = td3.TD3Config(
+        hidden_sizes=HIDDEN, batch_size=BATCH, policy_delay=POLICY_DELAY, matmul_dtype=dtype
+    )
     agent = TD3(config, obs_dim, act_dim)
     rng = np.random.default_rng(0)
 
@@ -484,20 +496,24 @@ def update_matmuls(obs_dim: int, act_dim: int) -> list[Matmul]:
     ]
 
 
-def time_matmul(m: int, k: int, n: int, reps: int = 64, min_seconds: float = 0.1) -> float:
-    """Seconds per float32 (m x k) @ (k x n), jitted, in a fori_loop; best of 5."""
+def time_matmul(
+    m: int, k: int, n: int, dtype: str = "float32", reps: int = 64, min_seconds: float = 0.1
+) -> float:
+    """Seconds per (m x k) @ (k x n) with ``dtype`` inputs, summed in float32; jitted, in a fori_loop."""
     import jax
     import jax.numpy as jnp
 
     rng = np.random.default_rng(0)
-    a = jnp.asarray(rng.standard_normal((m, k)), jnp.float32)
-    b = jnp.asarray(rng.standard_normal((k, n)), jnp.float32)
+    a = jnp.asarray(rng.standard_normal((m, k)), dtype)
+    b = jnp.asarray(rng.standard_normal((k, n)), dtype)
     perturb_a = m * k <= k * n  # perturb the smaller operand each iteration, so nothing is hoisted
 
     @jax.jit
     def chain(a: jax.Array, b: jax.Array) -> jax.Array:
         def body(_: int, s: jax.Array) -> jax.Array:
-            out = (a + s) @ b if perturb_a else a @ (b + s)
+            s = s.astype(dtype)
+            lhs, rhs = (a + s, b) if perturb_a else (a, b + s)
+            out = jnp.dot(lhs, rhs, preferred_element_type=jnp.float32)
             return 1e-30 * jnp.sum(out)
 
         return jax.lax.fori_loop(0, reps, body, jnp.zeros((), jnp.float32))
@@ -515,11 +531,18 @@ def time_matmul(m: int, k: int, n: int, reps: int = 64, min_seconds: float = 0.1
     return best / (calls * reps)
 
 
-def bench_limit(obs_dim: int, act_dim: int) -> dict[str, Any]:
-    """FLOPs per update and the update rate a perfect implementation would reach here."""
+def bench_limit(obs_dim: int, act_dim: int, dtype: str = "float32") -> dict[str, Any]:
+    """FLOPs per update and the update rate a perfect implementation would reach here.
+
+    For bfloat16 the critics' scalar output layers stay float32, as td3 runs them.
+    """
     matmuls = update_matmuls(obs_dim, act_dim)
     shapes = sorted({(mm.m, mm.k, mm.n) for mm in matmuls} | {(BATCH, 256, 256)})
-    seconds = {shape: time_matmul(*shape) for shape in shapes}
+
+    def shape_dtype(m: int, k: int, n: int) -> str:
+        return "float32" if 1 in (k, n) else dtype
+
+    seconds = {shape: time_matmul(*shape, dtype=shape_dtype(*shape)) for shape in shapes}
     flops = sum(mm.flops for mm in matmuls)
     ideal = sum(mm.count * seconds[(mm.m, mm.k, mm.n)] for mm in matmuls)
     return {
@@ -529,6 +552,11 @@ def bench_limit(obs_dim: int, act_dim: int) -> dict[str, Any]:
         "limit_updates_per_s": 1 / ideal,
         "matmul_gflops": {f"{m}x{k}x{n}": 2 * m * k * n / s / 1e9 for (m, k, n), s in seconds.items()},
     }
+
+
+def td3_key(dtype: str) -> str:
+    """Result key of td3 with this matmul dtype: "td3" (float32) or "td3_bf16"."""
+    return "td3" if dtype == "float32" else "td3_bf16"
 
 
 # -- report ----------------------------------------------------------------------------------------
@@ -580,39 +608,58 @@ def table(results: dict[str, Any], args: argparse.Namespace) -> str:
     rows: list[tuple[str, str]] = []
     train = r["train"]
     label = f"(N={args.steps} after S={args.start_steps} random + W={args.warmup} warm-up)"
+    names = {td3_key(d): f"td3 ({d} matmuls)" for d in args.dtypes}
     rows.append((f"{args.env} env alone, random actions", fmt(r["env_alone"]["env_steps_per_s"], " steps/s")))
-    for lib, name in (("td3", "td3"), *PEERS.items()):
+    for lib, name in (*names.items(), *PEERS.items()):
         res = train.get(lib, {})
         value = (
             fmt(res["env_steps_per_s"], " env-steps/s") if "env_steps_per_s" in res else res.get("skip", "")
         )
         rows.append((f"{name} training, learning phase {label}", value or res.get("error", "-")))
-    for lib, name in PEERS.items():
-        if "ratio_" + lib in r:
-            rows.append((f"ratio td3 / {name}", fmt(r["ratio_" + lib], "x", 2)))
-    u, lim = r["update"], r["limit"]
-    rows.append(
-        (
-            "td3 update only, device batch",
-            f"{fmt(u['updates_per_s'], ' updates/s')} ({fmt(1e3 / u['updates_per_s'], ' ms', 3)})",
+    for key, name in names.items():
+        for lib, peer in PEERS.items():
+            if f"ratio_{key}_{lib}" in r:
+                rows.append((f"ratio {name} / {peer}", fmt(r[f"ratio_{key}_{lib}"], "x", 2)))
+    for dtype in args.dtypes:
+        key, name = td3_key(dtype), names[td3_key(dtype)]
+        u, lim = r["update_" + key], r["limit_" + key]
+        rate = u["updates_per_s"]
+        rows.append(
+            (f"{name} update only, device batch", f"{fmt(rate, ' updates/s')} ({fmt(1e3 / rate, ' ms', 3)})")
         )
-    )
-    rows.append(("td3 update only, host numpy batch", fmt(u["host_batch_updates_per_s"], " updates/s")))
-    rows.append((f"td3 lax.scan over {u['scan_len']} updates", fmt(u["scan_updates_per_s"], " updates/s")))
-    rows.append(("matmul FLOPs per update (analytic)", fmt(lim["flops_per_update"] / 1e9, " GFLOP", 3)))
-    rows.append(("float32 matmul rate, 256x256 @ 256x256", fmt(lim["peak_gflops_256"], " GFLOP/s", 1)))
-    rows.append(
-        (
-            "float32 matmul rate, weighted over the update's shapes",
-            fmt(lim["shape_weighted_gflops"], " GFLOP/s", 1),
+        rows.append(
+            (f"{name} update only, host numpy batch", fmt(u["host_batch_updates_per_s"], " updates/s"))
         )
-    )
-    rows.append(
-        ("machine limit (update's matmuls back to back)", fmt(lim["limit_updates_per_s"], " updates/s"))
-    )
-    rows.append(("td3 update only, fraction of the limit", fmt(100 * r["update_fraction"], " %", 1)))
-    if "train_fraction" in r:
-        rows.append(("td3 training loop, fraction of the limit", fmt(100 * r["train_fraction"], " %", 1)))
+        rows.append(
+            (f"{name} lax.scan over {u['scan_len']} updates", fmt(u["scan_updates_per_s"], " updates/s"))
+        )
+        if dtype == args.dtypes[0]:
+            rows.append(
+                ("matmul FLOPs per update (analytic)", fmt(lim["flops_per_update"] / 1e9, " GFLOP", 3))
+            )
+        rows.append((f"{dtype} matmul rate, 256x256 @ 256x256", fmt(lim["peak_gflops_256"], " GFLOP/s", 1)))
+        rows.append(
+            (
+                f"{dtype} matmul rate, weighted over the update's shapes",
+                fmt(lim["shape_weighted_gflops"], " GFLOP/s", 1),
+            )
+        )
+        rows.append(
+            (
+                f"{dtype} machine limit (update's matmuls back to back)",
+                fmt(lim["limit_updates_per_s"], " updates/s"),
+            )
+        )
+        rows.append(
+            (f"{name} update only, fraction of that limit", fmt(100 * r["update_fraction_" + key], " %", 1))
+        )
+        if "train_fraction_" + key in r:
+            rows.append(
+                (
+                    f"{name} training loop, fraction of that limit",
+                    fmt(100 * r["train_fraction_" + key], " %", 1),
+                )
+            )
     if "buffer" in r:
         b = r["buffer"]
         rows.append(
@@ -623,11 +670,18 @@ def table(results: dict[str, Any], args: argparse.Namespace) -> str:
         )
         if "buffer_nbytes_mb" in b:
             rows.append(("  of which the buffer's arrays", fmt(b["buffer_nbytes_mb"], " MB")))
-    if "parallel" in r:
-        p = r["parallel"]
-        rows.append(("td3, 1 single-threaded process", fmt(p.get("one"), " seed-steps/s")))
-        rows.append((f"td3, {p['k']} single-threaded processes at once", fmt(p.get("many"), " seed-steps/s")))
+    for key, name in names.items():
+        if "parallel_" + key not in r:
+            continue
+        p = r["parallel_" + key]
+        rows.append((f"{name}, 1 single-threaded process", fmt(p.get("one"), " seed-steps/s")))
+        rows.append(
+            (f"{name}, {p['k']} single-threaded processes at once", fmt(p.get("many"), " seed-steps/s"))
+        )
         rows.append((f"  scaling ({p['k']} processes / 1)", fmt(p.get("scaling"), "x", 2)))
+        for lib, peer in PEERS.items():
+            if "ratio_" + lib in p:
+                rows.append((f"  {p['k']} processes / {peer} one seed", fmt(p["ratio_" + lib], "x", 2)))
     width = max(len(a) for a, _ in rows)
     lines = [f"| {'measurement':<{width}} | value |", f"|{'-' * (width + 2)}|-------|"]
     lines += [f"| {a:<{width}} | {b} |" for a, b in rows]
@@ -645,8 +699,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds-parallel", type=int, default=0, metavar="K", help="also run K td3 seeds at once")
     p.add_argument("--buffer-rss", action="store_true", help="peak RSS of a full 1M-transition buffer")
     p.add_argument("--no-peers", action="store_true", help="skip SB3 and SBX")
+    p.add_argument(
+        "--matmul-dtypes",
+        default="float32,bfloat16",
+        help="td3's matmul_dtype settings to measure, comma-separated (default: float32,bfloat16)",
+    )
     p.add_argument("--json", type=Path, help="also write the figures as JSON here")
-    for hidden in ("--worker", "--result", "--barrier"):  # internal: a subprocess's job
+    for hidden in ("--worker", "--result", "--barrier", "--dtype"):  # internal: a subprocess's job
         p.add_argument(hidden, help=argparse.SUPPRESS)
     for hidden in ("--seed", "--cpu", "--parties"):
         p.add_argument(hidden, help=argparse.SUPPRESS, type=int)
@@ -656,6 +715,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.start_steps < BATCH or args.warmup < 1 or args.steps < 1:
         p.error(f"need --start-steps >= {BATCH} (the batch size), --warmup >= 1 and --steps >= 1")
+    args.dtypes = [d.strip() for d in args.matmul_dtypes.split(",") if d.strip()]
+    if not args.dtypes or any(d not in ("float32", "bfloat16") for d in args.dtypes):
+        p.error(f"--matmul-dtypes takes float32 and/or bfloat16, got {args.matmul_dtypes!r}")
 
     t_begin = time.perf_counter()
     command = "python " + " ".join(shlex.quote(a) for a in [os.path.relpath(__file__), *sys.argv[1:]])
@@ -673,8 +735,9 @@ def main(argv: list[str] | None = None) -> int:
     log(f"{args.env}: obs {obs_dim}, act {act_dim}; env alone")
     results["env_alone"] = bench_env_alone(args.env, max(args.steps, 1000))
     train: dict[str, Any] = {}
-    log("td3 training run")
-    train["td3"] = run_one("td3", args)
+    for dtype in args.dtypes:
+        log(f"td3 training run ({dtype} matmuls)")
+        train[td3_key(dtype)] = run_one("td3", args, dtype=dtype)
     missing = [m for m in ("stable_baselines3", "sbx", "torch") if util.find_spec(m) is None]
     for lib, name in PEERS.items():
         if args.no_peers:
@@ -687,18 +750,21 @@ def main(argv: list[str] | None = None) -> int:
     if missing and not args.no_peers:
         print(f"peers not installed ({', '.join(missing)}); to compare: {INSTALL_HINT}", file=sys.stderr)
     results["train"] = train
-    td3_rate = train["td3"].get("env_steps_per_s")
-    for lib in PEERS:
-        if td3_rate and "env_steps_per_s" in train[lib]:
-            results["ratio_" + lib] = td3_rate / train[lib]["env_steps_per_s"]
-
-    log("td3 update-only rate")
-    results["update"] = bench_update(obs_dim, act_dim, args.updates, args.scan)
-    log("matmul rates (machine limit)")
-    results["limit"] = bench_limit(obs_dim, act_dim)
-    results["update_fraction"] = results["update"]["updates_per_s"] / results["limit"]["limit_updates_per_s"]
-    if td3_rate:
-        results["train_fraction"] = td3_rate / results["limit"]["limit_updates_per_s"]
+    for dtype in args.dtypes:
+        key = td3_key(dtype)
+        rate = train[key].get("env_steps_per_s")
+        for lib in PEERS:
+            if rate and "env_steps_per_s" in train[lib]:
+                results[f"ratio_{key}_{lib}"] = rate / train[lib]["env_steps_per_s"]
+        log(f"td3 update-only rate ({dtype})")
+        results["update_" + key] = bench_update(obs_dim, act_dim, args.updates, args.scan, dtype)
+        log(f"matmul rates, machine limit ({dtype})")
+        limit = results["limit_" + key] = bench_limit(obs_dim, act_dim, dtype)
+        results["update_fraction_" + key] = (
+            results["update_" + key]["updates_per_s"] / limit["limit_updates_per_s"]
+        )
+        if rate:
+            results["train_fraction_" + key] = rate / limit["limit_updates_per_s"]
 
     if args.buffer_rss:
         log("replay buffer RSS")
@@ -707,26 +773,31 @@ def main(argv: list[str] | None = None) -> int:
         k = args.seeds_parallel
         if k > len(os.sched_getaffinity(0)):
             print(f"warning: {k} processes on {len(os.sched_getaffinity(0))} cores", file=sys.stderr)
-        log("td3, 1 single-threaded process")
-        one = run_one("td3", args, cpu=0, single_thread=True)
-        log(f"td3, {k} single-threaded processes at once")
-        with contextlib.ExitStack() as stack:
-            folder = stack.enter_context(tempfile.TemporaryDirectory(prefix="bench-barrier-"))
-            runs = [
-                spawned("td3", args, seed=i, cpu=i, single_thread=True, barrier=(folder, k)) for i in range(k)
-            ]
-            waits = [stack.enter_context(run) for run in runs]
-            many = [w() for w in waits]
-        par: dict[str, Any] = {"k": k, "one_run": one, "runs": many}
-        if "env_steps_per_s" in one:
-            par["one"] = one["env_steps_per_s"]
-        if all("env_steps_per_s" in m for m in many):
-            span = max(m["wall_end"] for m in many) - min(m["wall_start"] for m in many)
-            par["many"] = k * args.steps / span
-            par["sum_of_rates"] = sum(m["env_steps_per_s"] for m in many)
-            if "one" in par:
-                par["scaling"] = par["many"] / par["one"]
-        results["parallel"] = par
+        for dtype in args.dtypes:
+            log(f"td3, 1 single-threaded process ({dtype})")
+            one = run_one("td3", args, cpu=0, single_thread=True, dtype=dtype)
+            log(f"td3, {k} single-threaded processes at once ({dtype})")
+            with contextlib.ExitStack() as stack:
+                folder = stack.enter_context(tempfile.TemporaryDirectory(prefix="bench-barrier-"))
+                runs = [
+                    spawned("td3", args, seed=i, cpu=i, single_thread=True, barrier=(folder, k), dtype=dtype)
+                    for i in range(k)
+                ]
+                waits = [stack.enter_context(run) for run in runs]
+                many = [w() for w in waits]
+            par: dict[str, Any] = {"k": k, "one_run": one, "runs": many}
+            if "env_steps_per_s" in one:
+                par["one"] = one["env_steps_per_s"]
+            if all("env_steps_per_s" in m for m in many):
+                span = max(m["wall_end"] for m in many) - min(m["wall_start"] for m in many)
+                par["many"] = k * args.steps / span
+                par["sum_of_rates"] = sum(m["env_steps_per_s"] for m in many)
+                if "one" in par:
+                    par["scaling"] = par["many"] / par["one"]
+                for lib in PEERS:
+                    if "env_steps_per_s" in train[lib]:
+                        par["ratio_" + lib] = par["many"] / train[lib]["env_steps_per_s"]
+            results["parallel_" + td3_key(dtype)] = par
 
     results["total_seconds"] = time.perf_counter() - t_begin
     mach, vers = machine(), versions()
@@ -739,10 +810,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     print("versions: " + ", ".join(f"{k} {v}" for k, v in vers.items()))
     print(f"took {results['total_seconds']:.0f} s; reproduce: {command}")
-    if results["update_fraction"] > 1 or results.get("train_fraction", 0) > 1:
+    fractions = [v for k, v in results.items() if k.startswith(("update_fraction", "train_fraction"))]
+    if any(f > 1 for f in fractions):
         print("note: a fraction above 100 % means the matmul timings were disturbed (busy machine?)")
     if args.json:
-        internal = ("worker", "result", "seed", "cpu", "barrier", "parties", "json")
+        internal = ("worker", "result", "seed", "cpu", "barrier", "parties", "json", "dtype")
         settings = {k: v for k, v in vars(args).items() if k not in internal}
         payload = {"command": command, "settings": settings, "machine": mach, "versions": vers, **results}
         args.json.write_text(json.dumps(payload, indent=2, default=str) + "\n")

@@ -22,6 +22,8 @@ from td3.errors import ConfigError
         ({"start_steps": 25e3}, r"start_steps must be an integer, got 25000.0"),
         ({"hidden_sizes": (0, 4)}, r"hidden_sizes must be positive"),
         ({"actor_lr": float("nan")}, r"actor_lr must be a finite number"),
+        ({"matmul_dtype": "float16"}, r"matmul_dtype must be one of float32, bfloat16, got 'float16'"),
+        ({"matmul_dtype": 16}, r"matmul_dtype must be a string"),
     ],
 )
 def test_invalid_settings_raise_with_the_fix(changes: dict, message: str) -> None:

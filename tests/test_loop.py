@@ -23,11 +23,13 @@ def _rows(path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
-def test_pendulum_learns(tmp_path) -> None:
+@pytest.mark.parametrize("matmul_dtype", ["float32", "bfloat16"])
+def test_pendulum_learns(tmp_path, matmul_dtype: str) -> None:
     """TD3 reaches a deterministic eval return >= -400 on Pendulum-v1 within 20k steps (issue 2).
 
     Small networks and Pendulum's usual lr 1e-3 / gamma 0.98 keep it fast; seeds 0-2 all pass -200 by
-    10k steps on the development machine, so -400 leaves room for other CPUs' rounding.
+    10k steps on the development machine, so -400 leaves room for other CPUs' rounding. The same holds
+    with bfloat16 matmuls (the speed switch of issue 4).
     """
     config = td3.TD3Config(
         hidden_sizes=(64, 64),
@@ -37,6 +39,7 @@ def test_pendulum_learns(tmp_path) -> None:
         start_steps=1000,
         batch_size=128,
         eval_every=2500,
+        matmul_dtype=matmul_dtype,
     )
     result = td3.train("Pendulum-v1", config, steps=10_000, seed=0, out=tmp_path / "run", progress=False)
     returns = [float(r["return_mean"]) for r in _rows(tmp_path / "run" / "eval.csv")]

@@ -15,6 +15,8 @@ from typing import Any
 
 from td3.errors import ConfigError
 
+MATMUL_DTYPES = ("float32", "bfloat16")
+
 
 def _f(default: Any, help: str) -> Any:
     return field(default=default, metadata={"help": help})
@@ -41,6 +43,10 @@ class TD3Config:
     eval_episodes: int = _f(10, "episodes per evaluation")
     checkpoint_every: int = _f(50_000, "env steps between checkpoints (0 = only at the end and on stop)")
     log_every: int = _f(1_000, "env steps between TensorBoard scalars and plain log lines")
+    matmul_dtype: str = _f(
+        "float32",
+        "matmul input precision: float32, or bfloat16 (mixed precision; params and sums stay float32)",
+    )
 
     def __post_init__(self) -> None:
         _check_types(self)
@@ -68,7 +74,7 @@ class TD3Config:
 
 
 def _type_name(tp: Any) -> str:
-    return {int: "an integer", float: "a number", bool: "true or false"}.get(tp, str(tp))
+    return {int: "an integer", float: "a number", bool: "true or false", str: "a string"}.get(tp, str(tp))
 
 
 def _check_types(cfg: TD3Config) -> None:
@@ -81,6 +87,8 @@ def _check_types(cfg: TD3Config) -> None:
                 object.__setattr__(cfg, f.name, float(value))
         elif tp is int:
             ok = isinstance(value, int) and not isinstance(value, bool)
+        elif tp is str:
+            ok = isinstance(value, str)
         elif typing.get_origin(tp) is tuple:
             ok = (
                 isinstance(value, tuple)
@@ -90,7 +98,7 @@ def _check_types(cfg: TD3Config) -> None:
         else:  # pragma: no cover - every field is covered above
             ok = True
         if not ok:
-            want = "a comma-separated list of integers" if tp not in (int, float) else _type_name(tp)
+            want = "a comma-separated list of integers" if tp not in (int, float, str) else _type_name(tp)
             raise ConfigError(f"{f.name} must be {want}, got {value!r}")
 
 
@@ -123,6 +131,10 @@ def _check_ranges(c: TD3Config) -> None:
     need(c.eval_episodes >= 1, f"eval_episodes must be >= 1, got {c.eval_episodes}")
     need(c.checkpoint_every >= 0, f"checkpoint_every must be >= 0, got {c.checkpoint_every}")
     need(c.log_every >= 1, f"log_every must be >= 1, got {c.log_every}")
+    need(
+        c.matmul_dtype in MATMUL_DTYPES,
+        f"matmul_dtype must be one of {', '.join(MATMUL_DTYPES)}, got {c.matmul_dtype!r}",
+    )
 
 
 # The paper uses 1,000 random steps on these three small tasks (Fujimoto et al. 2018, appendix).
@@ -188,11 +200,13 @@ def _parse_value(name: str, tp: Any, raw: str) -> Any:
             return int(raw.replace("_", ""))
         if tp is float:
             return float(raw)
+        if tp is str:
+            return raw
         if typing.get_origin(tp) is tuple or isinstance(tp, types.GenericAlias):
             return tuple(int(v) for v in raw.replace("x", ",").split(",") if v.strip())
     except ValueError:
         pass
-    want = "a comma-separated list of integers" if tp not in (int, float) else _type_name(tp)
+    want = "a comma-separated list of integers" if tp not in (int, float, str) else _type_name(tp)
     raise ConfigError(f"{name} must be {want}, got {raw!r}")
 
 

@@ -14,6 +14,48 @@ import jax
 import jax.numpy as jnp
 
 
+def matmul(x: jax.Array, kernel: jax.Array, dtype: str = "float32") -> jax.Array:
+    """x @ kernel with its inputs rounded to ``dtype``, summed and returned in float32.
+
+    "bfloat16" is mixed precision: parameters, activations, gradients and optimizer states stay
+    float32; the inputs of every matmul, forward and backward, keep 8 mantissa bits instead of 24.
+    CPUs with AMX or AVX512-BF16 run those matmuls ~3x faster.
+    """
+    if dtype == "float32" or kernel.shape[-1] == 1:
+        # A scalar output layer is a matrix-vector product: memory-bound, no faster in bfloat16.
+        return x @ kernel
+    return _low_precision_matmul(x, kernel)
+
+
+def _dot(a: jax.Array, b: jax.Array, dims: tuple) -> jax.Array:
+    a, b = a.astype(jnp.bfloat16), b.astype(jnp.bfloat16)
+    return jax.lax.dot_general(a, b, (dims, ((), ())), preferred_element_type=jnp.float32)
+
+
+@jax.custom_vjp
+def _low_precision_matmul(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    return _dot(x, kernel, ((x.ndim - 1,), (0,)))
+
+
+def _low_precision_fwd(x: jax.Array, kernel: jax.Array) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
+    return _low_precision_matmul(x, kernel), (x, kernel)
+
+
+def _low_precision_bwd(res: tuple[jax.Array, jax.Array], g: jax.Array) -> tuple[jax.Array, jax.Array]:
+    # Without this rule JAX's own transpose multiplies the float32 cotangent by a bfloat16 operand,
+    # which XLA runs as a float32 matmul: two thirds of the work would not get faster.
+    x, kernel = res
+    dx = _dot(g, kernel, ((g.ndim - 1,), (1,)))  # g @ kernel.T
+    # x.T @ g with the transpose done first: XLA's fast bfloat16 kernels take only a left operand
+    # contracted over its last axis (the barrier keeps XLA from folding the transpose into the dot).
+    x_t = jax.lax.optimization_barrier(x.reshape(-1, x.shape[-1]).astype(jnp.bfloat16).T)
+    dkernel = _dot(x_t, g.reshape(-1, g.shape[-1]), ((1,), (0,)))
+    return dx, dkernel
+
+
+_low_precision_matmul.defvjp(_low_precision_fwd, _low_precision_bwd)
+
+
 def _uniform(bound: float):
     def init(key: jax.Array, shape: tuple[int, ...], dtype=jnp.float32) -> jax.Array:
         return jax.random.uniform(key, shape, dtype, -bound, bound)
@@ -25,24 +67,26 @@ class Linear(nn.Module):
     """A dense layer initialised like ``torch.nn.Linear``."""
 
     features: int
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         bound = 1.0 / jnp.sqrt(x.shape[-1])
         kernel = self.param("kernel", _uniform(bound), (x.shape[-1], self.features))
         bias = self.param("bias", _uniform(bound), (self.features,))
-        return x @ kernel + bias
+        return matmul(x, kernel, self.matmul_dtype) + bias
 
 
 class MLP(nn.Module):
     hidden_sizes: Sequence[int]
     out_features: int
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         for width in self.hidden_sizes:
-            x = nn.relu(Linear(width)(x))
-        return Linear(self.out_features)(x)
+            x = nn.relu(Linear(width, self.matmul_dtype)(x))
+        return Linear(self.out_features, self.matmul_dtype)(x)
 
 
 class Actor(nn.Module):
@@ -50,10 +94,11 @@ class Actor(nn.Module):
 
     hidden_sizes: Sequence[int]
     act_dim: int
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
-        return jnp.tanh(MLP(self.hidden_sizes, self.act_dim)(obs))
+        return jnp.tanh(MLP(self.hidden_sizes, self.act_dim, self.matmul_dtype)(obs))
 
 
 class Critics(nn.Module):
@@ -64,6 +109,7 @@ class Critics(nn.Module):
 
     hidden_sizes: Sequence[int]
     num_critics: int = 2
+    matmul_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
@@ -75,5 +121,5 @@ class Critics(nn.Module):
             out_axes=0,
             axis_size=self.num_critics,
         )
-        q = ensemble(self.hidden_sizes, 1)(jnp.concatenate([obs, action], axis=-1))
+        q = ensemble(self.hidden_sizes, 1, self.matmul_dtype)(jnp.concatenate([obs, action], axis=-1))
         return q[..., 0]

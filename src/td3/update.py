@@ -53,10 +53,12 @@ class TD3(struct.PyTreeNode):
 
     @property
     def actor_net(self) -> Actor:
-        return Actor(self.config.hidden_sizes, self.act_dim)
+        return Actor(self.config.hidden_sizes, self.act_dim, self.config.matmul_dtype)
 
     def critic_net(self, num_critics: int | None = None) -> Critics:
-        return Critics(self.config.hidden_sizes, num_critics or self.config.num_critics)
+        return Critics(
+            self.config.hidden_sizes, num_critics or self.config.num_critics, self.config.matmul_dtype
+        )
 
     @property
     def actor_tx(self) -> optax.GradientTransformation:

@@ -1,0 +1,74 @@
+"""The bfloat16 matmul switch: inputs rounded to 8 mantissa bits, sums in float32, both directions."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from td3.config import TD3Config
+from td3.networks import matmul
+from td3.update import TD3, Batch
+
+EPS = 2.0**-10  # below bfloat16's spacing at 1 (2^-7): 1 + EPS rounds to 1, exact in float32
+
+
+def test_forward_rounds_inputs_and_sums_in_float32() -> None:
+    x = jnp.array([[256.0, 1.0], [1.0 + EPS, 0.0]])
+    kernel = jnp.ones((2, 2))
+    np.testing.assert_array_equal(matmul(x, kernel, "float32"), [[257, 257], [1 + EPS, 1 + EPS]])
+    # 256 + 1 = 257 is not a bfloat16 (spacing 2 there): the sum was kept in float32.
+    np.testing.assert_array_equal(matmul(x, kernel, "bfloat16"), [[257, 257], [1, 1]])
+
+
+def test_backward_rounds_the_cotangent_too() -> None:
+    x, kernel = jnp.array([[1.0, 0.0]]), jnp.eye(2)
+    g = jnp.array([[1.0 + EPS, 0.0]])
+    for dtype, want in (("float32", 1 + EPS), ("bfloat16", 1.0)):
+        _, vjp = jax.vjp(lambda a, b, d=dtype: matmul(a, b, d), x, kernel)
+        dx, dkernel = vjp(g)
+        np.testing.assert_array_equal(dx, [[want, 0]])  # g @ kernel.T
+        np.testing.assert_array_equal(dkernel, [[want, 0], [0, 0]])  # x.T @ g
+        assert dx.dtype == dkernel.dtype == jnp.float32
+
+
+def test_scalar_output_layer_stays_float32() -> None:
+    x, kernel = jnp.array([[1.0 + EPS]]), jnp.ones((1, 1))
+    np.testing.assert_array_equal(matmul(x, kernel, "bfloat16"), [[1 + EPS]])
+
+
+def _batch(seed: int) -> Batch:
+    rng = np.random.default_rng(seed)
+    f = np.float32
+    return Batch(
+        obs=rng.standard_normal((64, 5)).astype(f),
+        action=rng.uniform(-1, 1, (64, 2)).astype(f),
+        reward=rng.standard_normal(64).astype(f),
+        next_obs=rng.standard_normal((64, 5)).astype(f),
+        terminated=(rng.random(64) < 0.1).astype(f),
+    )
+
+
+def _run(dtype: str, n: int = 10):
+    agent = TD3(TD3Config(hidden_sizes=(64, 64), matmul_dtype=dtype, policy_delay=2), obs_dim=5, act_dim=2)
+    state = agent.init(jax.random.PRNGKey(0))
+    update = jax.jit(agent.update)
+    losses = []
+    for i in range(n):
+        state, metrics = update(state, _batch(i))
+        losses.append(float(metrics["critic_loss"]))
+    return state, np.array(losses)
+
+
+def test_bfloat16_update_tracks_float32_and_repeats_bit_for_bit() -> None:
+    full, full_losses = _run("float32")
+    low, low_losses = _run("bfloat16")
+    again, _ = _run("bfloat16")
+    for a, b in zip(jax.tree.leaves(low), jax.tree.leaves(again), strict=True):
+        np.testing.assert_array_equal(a, b)
+    # bfloat16 keeps ~3 significant digits: after 10 updates the losses agree to ~1 %, the weights differ.
+    np.testing.assert_allclose(low_losses, full_losses, rtol=2e-2)
+    kernel = ("params", "MLP_0", "Linear_0", "kernel")
+    a, b = full.actor, low.actor
+    for name in kernel:
+        a, b = a[name], b[name]
+    assert not np.array_equal(a, b)
+    np.testing.assert_allclose(b, a, atol=2e-3)
