@@ -138,3 +138,20 @@ def test_bad_input(tmp_path: Path) -> None:
     raises_one_line("share no evaluation step", [disjoint_a, disjoint_b], out)
 
     assert not out.exists()
+
+
+def test_setting_label_names_the_fields_changed_from_the_preset() -> None:
+    from td3.config import preset
+    from td3.plot import setting_label
+
+    def record(env: str, name: str, **changes) -> dict:
+        config = preset(name, env).to_dict() | changes
+        return {"env_id": env, "env_name": env, "preset": name, "config": config}
+
+    assert setting_label(record("Ant-v5", "fujimoto")) == "fujimoto"
+    # Pendulum's 1k random steps come from the preset itself: no change to name.
+    assert setting_label(record("Pendulum-v1", "paper")) == "paper"
+    # Logging and checkpoint intervals do not change what is learned; the matmul dtype and sizes do.
+    changed = record("Ant-v5", "fujimoto", matmul_dtype="bfloat16", checkpoint_every=9, hidden_sizes=[64, 64])
+    assert setting_label(changed) == "fujimoto, hidden_sizes=64,64, matmul_dtype=bfloat16"
+    assert setting_label({"preset": "mine", "config": {"tau": 0.1}}) == "mine"  # not a built-in preset

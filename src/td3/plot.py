@@ -1,9 +1,10 @@
-"""``plot_runs(DIRS, OUT)``: learning curves of run directories, one line per (env, preset), as a PNG.
+"""``plot_runs(DIRS, OUT)``: learning curves of run directories, one line per (env, setting), as a PNG.
 
-Runs that share env and preset are different seeds of one setting: their line is the mean over seeds
-at the evaluation steps all of them reached, with a band across seeds (min-max for 1-2 seeds, a 95%
-Student-t interval of the mean for 3 or more). The figure is drawn without pyplot, so it never
-touches the caller's matplotlib backend.
+A setting is the preset plus any config field the run changed from it (``--set``), e.g.
+"fujimoto, matmul_dtype=bfloat16". Runs that share env and setting are different seeds of it: their
+line is the mean over seeds at the evaluation steps all of them reached, with a band across seeds
+(min-max for 1-2 seeds, a 95% Student-t interval of the mean for 3 or more). The figure is drawn
+without pyplot, so it never touches the caller's matplotlib backend.
 """
 
 from __future__ import annotations
@@ -18,7 +19,11 @@ from pathlib import Path
 import numpy as np
 
 from td3 import rundir
-from td3.errors import RunDirError
+from td3.config import preset
+from td3.errors import RunDirError, TD3Error
+
+# Fields that change what is logged or saved, not what is learned: runs differing only here are one setting.
+_BOOKKEEPING = ("checkpoint_every", "log_every")
 
 # Two-sided 95% Student-t quantiles t_{0.975, df}, df = 1..30.
 _T975 = (
@@ -49,6 +54,24 @@ class Run:
     steps: np.ndarray
     returns: np.ndarray
     episodes: set[int]
+    setting: str = ""  # the preset and the fields changed from it; the line's label
+
+
+def setting_label(record: dict) -> str:
+    """The preset's name, then each config field whose value differs from that preset's."""
+    name, config = str(record.get("preset", "")), record.get("config")
+    if not isinstance(config, dict):
+        return name
+    try:
+        base = preset(name, record.get("env_id") or record.get("env_name")).to_dict()
+    except TD3Error:  # not a built-in preset: nothing to compare with
+        return name
+    changed = [
+        f"{key}={','.join(map(str, value)) if isinstance(value, list) else value}"
+        for key, value in sorted(config.items())
+        if key in base and key not in _BOOKKEEPING and base[key] != value
+    ]
+    return ", ".join([name, *changed])
 
 
 def read_run(path: str | Path) -> Run:
@@ -86,15 +109,16 @@ def read_run(path: str | Path) -> Run:
         steps=np.asarray(steps, np.int64)[order],
         returns=np.asarray(returns, np.float64)[order],
         episodes=episodes,
+        setting=setting_label(record),
     )
 
 
 @dataclass
 class Curve:
-    """One line of the plot: the runs of one (env, preset) on their common steps."""
+    """One line of the plot: the runs of one (env, setting) on their common steps."""
 
     env_name: str
-    preset: str
+    setting: str  # preset and changed fields
     seeds: list[int]
     steps: np.ndarray
     mean: np.ndarray
@@ -112,7 +136,7 @@ def curve(runs: Sequence[Run]) -> Curve:
     if common.size == 0:
         dirs = ", ".join(str(r.path) for r in runs)
         raise RunDirError(
-            f"runs of {first.env_name} ({first.preset}) share no evaluation step ({dirs}); "
+            f"runs of {first.env_name} ({first.setting or first.preset}) share no evaluation step ({dirs}); "
             "give them the same eval_every"
         )
     # The last row for a step wins (a resumed run may have re-evaluated it).
@@ -126,7 +150,9 @@ def curve(runs: Sequence[Run]) -> Curve:
     else:
         half = t975(n - 1) * table.std(axis=0, ddof=1) / math.sqrt(n)
         low, high, band = mean - half, mean + half, "band: 95% t-interval of the mean"
-    return Curve(first.env_name, first.preset, [r.seed for r in runs], common, mean, low, high, band)
+    return Curve(
+        first.env_name, first.setting or first.preset, [r.seed for r in runs], common, mean, low, high, band
+    )
 
 
 def format_steps(x: float, _pos: object = None) -> str:
@@ -146,7 +172,8 @@ def plot_runs(
 ) -> Path:
     """Plot the evaluation curves of ``run_dirs`` into the PNG ``out_path`` (written atomically).
 
-    Runs with the same env and preset become one line (mean over seeds, shaded band across seeds).
+    Runs with the same env and setting (preset plus changed fields) become one line (mean over seeds,
+    shaded band across seeds).
     ``ref`` draws a dashed horizontal line labelled ``ref_label`` and its value (e.g. a paper's score).
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -166,7 +193,7 @@ def plot_runs(
             runs.append(read_run(d))
     groups: dict[tuple[str, str], list[Run]] = {}
     for run in runs:
-        groups.setdefault((run.env_name, run.preset), []).append(run)
+        groups.setdefault((run.env_name, run.setting), []).append(run)
     curves = [curve(g) for g in groups.values()]
 
     fig = Figure(figsize=(8, 5), dpi=150, layout="constrained")
@@ -176,7 +203,7 @@ def plot_runs(
     envs = {c.env_name for c in curves}
     for c, color in zip(curves, colors, strict=True):
         n = len(c.seeds)
-        name = c.preset if len(envs) == 1 else f"{c.env_name} {c.preset}"
+        name = c.setting if len(envs) == 1 else f"{c.env_name} {c.setting}"
         label = f"{name}: {'1 seed' if n == 1 else f'mean of {n} seeds'}"
         if c.band:
             label += f" ({c.band})"
