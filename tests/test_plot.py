@@ -155,3 +155,17 @@ def test_setting_label_names_the_fields_changed_from_the_preset() -> None:
     changed = record("Ant-v5", "fujimoto", matmul_dtype="bfloat16", checkpoint_every=9, hidden_sizes=[64, 64])
     assert setting_label(changed) == "fujimoto, hidden_sizes=64,64, matmul_dtype=bfloat16"
     assert setting_label({"preset": "mine", "config": {"tau": 0.1}}) == "mine"  # not a built-in preset
+
+
+def test_max_step_cuts_every_run(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import td3.plot as plot
+
+    seen: list[np.ndarray] = []
+    real_curve = plot.curve
+    monkeypatch.setattr(plot, "curve", lambda runs: seen.append(runs[0].steps) or real_curve(runs))
+    long = fake_run(tmp_path, "long", 0)  # 5k .. 200k
+    short = fake_run(tmp_path, "short", 0, preset="paper", steps=STEPS[:10])  # 5k .. 50k
+    plot_runs([long, short], tmp_path / "cut.png", max_step=50_000)
+    assert [s.max() for s in seen] == [50_000, 50_000]
+    with pytest.raises(RunDirError, match="no evaluation at or before step 1000$"):
+        plot_runs([long], tmp_path / "none.png", max_step=1000)

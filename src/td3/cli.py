@@ -209,7 +209,8 @@ def video(
 @app.command()
 def plot(
     run_dirs: Annotated[
-        list[Path], typer.Argument(help="run directories; same env and preset form one line")
+        list[Path],
+        typer.Argument(help="run directories; same env and setting (preset and --set changes) form one line"),
     ],
     out: Annotated[Path, typer.Option(help="PNG file to write")] = Path("curve.png"),
     ref: Annotated[
@@ -217,12 +218,15 @@ def plot(
     ] = None,
     ref_label: Annotated[str, typer.Option(help="legend label of the reference line")] = "reference",
     title: Annotated[str | None, typer.Option(help="plot title [default: the env names]")] = None,
+    max_step: Annotated[
+        int | None, typer.Option(help="plot evaluations up to this env step only [default: all]", min=1)
+    ] = None,
 ) -> None:
     """Plot evaluation return against steps: mean over seeds with a band across them."""
     from td3.plot import plot_runs
 
     with _user_errors():
-        path = plot_runs(run_dirs, out, ref=ref, title=title, ref_label=ref_label)
+        path = plot_runs(run_dirs, out, ref=ref, title=title, ref_label=ref_label, max_step=max_step)
     typer.echo(f"wrote {path}")
 
 

@@ -169,12 +169,14 @@ def plot_runs(
     ref: float | None = None,
     title: str | None = None,
     ref_label: str = "reference",
+    max_step: int | None = None,
 ) -> Path:
     """Plot the evaluation curves of ``run_dirs`` into the PNG ``out_path`` (written atomically).
 
     Runs with the same env and setting (preset plus changed fields) become one line (mean over seeds,
     shaded band across seeds).
     ``ref`` draws a dashed horizontal line labelled ``ref_label`` and its value (e.g. a paper's score).
+    ``max_step`` keeps the evaluations up to that env step (e.g. to compare runs of different lengths).
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -190,7 +192,13 @@ def plot_runs(
         resolved = Path(d).resolve()
         if resolved not in seen:
             seen.add(resolved)
-            runs.append(read_run(d))
+            run = read_run(d)
+            if max_step is not None:
+                keep = run.steps <= max_step
+                if not keep.any():
+                    raise RunDirError(f"{d} has no evaluation at or before step {max_step}")
+                run.steps, run.returns = run.steps[keep], run.returns[keep]
+            runs.append(run)
     groups: dict[tuple[str, str], list[Run]] = {}
     for run in runs:
         groups.setdefault((run.env_name, run.setting), []).append(run)
