@@ -84,8 +84,10 @@ class ReplayBuffer:
         """Step 4: a mini-batch drawn uniformly, with replacement, from what is stored."""
         idx = rng.integers(0, self.size, size=batch_size)
         nxt = self.next_row[idx]
-        in_episode = (nxt >= 0)[:, None]
-        next_obs = np.where(in_episode, self.obs[np.maximum(nxt, 0)], self.final_obs[np.maximum(-1 - nxt, 0)])
+        next_obs = self.obs[np.maximum(nxt, 0)]
+        ends = np.flatnonzero(nxt < 0)  # episode ends: s' is in final_obs (a few rows per batch)
+        if ends.size:
+            next_obs[ends] = self.final_obs[-1 - nxt[ends]]
         return Batch(
             self.obs[self.obs_row[idx]], self.action[idx], self.reward[idx], next_obs, self.terminated[idx]
         )
