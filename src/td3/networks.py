@@ -19,7 +19,7 @@ def matmul(x: jax.Array, kernel: jax.Array, dtype: str = "float32") -> jax.Array
 
     "bfloat16" is mixed precision: parameters, activations, gradients and optimizer states stay
     float32; the inputs of every matmul, forward and backward, keep 8 mantissa bits instead of 24.
-    CPUs with AMX or AVX512-BF16 run those matmuls ~3x faster.
+    On a CPU with AMX the benchmark measured these matmuls at ~2x the float32 rate (see README, Speed).
     """
     if dtype == "float32" or kernel.shape[-1] == 1:
         # A scalar output layer is a matrix-vector product: memory-bound, no faster in bfloat16.
