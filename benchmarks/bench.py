@@ -81,6 +81,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from td3.config import MATMUL_DTYPES
+
 SINGLE_THREAD_XLA = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 HIDDEN = (256, 256)
 BATCH = 256
@@ -716,7 +718,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.start_steps < BATCH or args.warmup < 1 or args.steps < 1:
         p.error(f"need --start-steps >= {BATCH} (the batch size), --warmup >= 1 and --steps >= 1")
     args.dtypes = [d.strip() for d in args.matmul_dtypes.split(",") if d.strip()]
-    if not args.dtypes or any(d not in ("float32", "bfloat16") for d in args.dtypes):
+    if not args.dtypes or any(d not in MATMUL_DTYPES for d in args.dtypes):
         p.error(f"--matmul-dtypes takes float32 and/or bfloat16, got {args.matmul_dtypes!r}")
 
     t_begin = time.perf_counter()

@@ -74,7 +74,9 @@ class TD3Config:
 
 
 def _type_name(tp: Any) -> str:
-    return {int: "an integer", float: "a number", bool: "true or false", str: "a string"}.get(tp, str(tp))
+    """How an error message names a field's type; the only other field type is tuple[int, ...]."""
+    names = {int: "an integer", float: "a number", bool: "true or false", str: "a string"}
+    return names.get(tp, "a comma-separated list of integers")
 
 
 def _check_types(cfg: TD3Config) -> None:
@@ -98,8 +100,7 @@ def _check_types(cfg: TD3Config) -> None:
         else:  # pragma: no cover - every field is covered above
             ok = True
         if not ok:
-            want = "a comma-separated list of integers" if tp not in (int, float, str) else _type_name(tp)
-            raise ConfigError(f"{f.name} must be {want}, got {value!r}")
+            raise ConfigError(f"{f.name} must be {_type_name(tp)}, got {value!r}")
 
 
 def _check_ranges(c: TD3Config) -> None:
@@ -206,8 +207,7 @@ def _parse_value(name: str, tp: Any, raw: str) -> Any:
             return tuple(int(v) for v in raw.replace("x", ",").split(",") if v.strip())
     except ValueError:
         pass
-    want = "a comma-separated list of integers" if tp not in (int, float, str) else _type_name(tp)
-    raise ConfigError(f"{name} must be {want}, got {raw!r}")
+    raise ConfigError(f"{name} must be {_type_name(tp)}, got {raw!r}")
 
 
 def field_help() -> list[tuple[str, str, str]]:
