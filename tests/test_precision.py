@@ -1,8 +1,11 @@
 """The bfloat16 matmul switch: inputs rounded to 8 mantissa bits, sums in float32, both directions."""
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from td3.config import TD3Config
 from td3.networks import matmul
@@ -72,3 +75,32 @@ def test_bfloat16_update_tracks_float32_and_repeats_bit_for_bit() -> None:
         a, b = a[name], b[name]
     assert not np.array_equal(a, b)
     np.testing.assert_allclose(b, a, atol=2e-3)
+
+
+def _cpu_has_bfloat16_matmul() -> bool:
+    try:
+        flags = open("/proc/cpuinfo").read()
+    except OSError:
+        return False
+    return jax.default_backend() == "cpu" and ("avx512_bf16" in flags or "amx_bf16" in flags)
+
+
+@pytest.mark.skipif(not _cpu_has_bfloat16_matmul(), reason="needs a CPU with bfloat16 matmul instructions")
+def test_every_bfloat16_matmul_of_the_update_multiplies_bfloat16() -> None:
+    # XLA silently multiplies a bfloat16 dot in float32 when its operands are not laid out as its
+    # fast kernels want (e.g. a transposed view): the rounding still happens, only the speed is lost.
+    agent = TD3(TD3Config(hidden_sizes=(256, 256), matmul_dtype="bfloat16"), obs_dim=17, act_dim=6)
+    state = agent.init(jax.random.PRNGKey(0))
+    zeros = np.zeros((256, 17), np.float32)
+    batch = Batch(zeros, np.zeros((256, 6), np.float32), zeros[:, 0], zeros, zeros[:, 0])
+    hlo = jax.jit(agent.update).lower(state, batch).compile().as_text()
+    types = dict(re.findall(r"%([\w.-]+) = (\w+\[[\d,]*\])", hlo))
+    dots = re.findall(r"= (\w+\[[\d,]*\])\S* dot\(%([\w.-]+), %([\w.-]+)\)", hlo)
+    wide = []
+    for out, lhs, rhs in dots:
+        shapes = [out, types[lhs], types[rhs]]
+        dims = [s[s.index("[") + 1 : -1].split(",") for s in shapes]
+        if not any("1" in d or len(d) < 2 for d in dims):  # scalar output layers stay float32 by design
+            wide.append(shapes)
+    assert len(wide) >= 10  # forward, dx and dkernel of the hidden layers of all four networks
+    assert [s for s in wide if not (s[1].startswith("bf16") and s[2].startswith("bf16"))] == []

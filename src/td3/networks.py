@@ -46,9 +46,12 @@ def _low_precision_bwd(res: tuple[jax.Array, jax.Array], g: jax.Array) -> tuple[
     # which XLA runs as a float32 matmul: two thirds of the work would not get faster.
     x, kernel = res
     dx = _dot(g, kernel, ((g.ndim - 1,), (1,)))  # g @ kernel.T
-    # x.T @ g with the transpose done first: XLA's fast bfloat16 kernels take only a left operand
-    # contracted over its last axis (the barrier keeps XLA from folding the transpose into the dot).
-    x_t = jax.lax.optimization_barrier(x.reshape(-1, x.shape[-1]).astype(jnp.bfloat16).T)
+    # x.T @ g with the transpose written out first: XLA's fast bfloat16 kernels (its YNN fusions) take
+    # only row-major operands, the left one contracted over its last axis, and multiply anything else
+    # in float32. A transpose behind a barrier alone stays a column-major view; flattening it behind
+    # the barrier makes XLA write the transposed rows (measured: update 2.96 -> 2.35 ms on Ant-v5).
+    x2 = x.reshape(-1, x.shape[-1]).astype(jnp.bfloat16)
+    x_t = jax.lax.optimization_barrier(x2.T.reshape(-1)).reshape(x2.shape[1], x2.shape[0])
     dkernel = _dot(x_t, g.reshape(-1, g.shape[-1]), ((1,), (0,)))
     return dx, dkernel
 
