@@ -5,6 +5,7 @@ import json
 import pytest
 from typer.testing import CliRunner
 
+from td3 import parallel
 from td3.cli import app
 from td3.errors import ConfigError
 from td3.parallel import parse_seeds
@@ -36,3 +37,37 @@ def test_train_seeds_in_parallel(tmp_path) -> None:
     assert returns[0] != returns[1]  # each process really ran its own seed
     again = CliRunner().invoke(app, args)
     assert again.exit_code == 2 and "already holds files" in again.output
+
+
+class _FakeProc:
+    """A child that exits on its second poll."""
+
+    started: list["_FakeProc"] = []
+
+    def __init__(self, cmd: list[str], env: dict[str, str]) -> None:
+        self.pid, self.polls, self.returncode = 1000 + len(self.started), 0, None
+        self.started.append(self)
+
+    def poll(self) -> int | None:
+        self.polls += 1
+        self.returncode = 0 if self.polls >= 2 else None
+        return self.returncode
+
+
+def test_each_parallel_seed_gets_a_core_of_its_own(tmp_path, monkeypatch) -> None:
+    pinned: dict[int, set[int]] = {}
+    monkeypatch.setattr(parallel.os, "sched_getaffinity", lambda pid: {4, 7}, raising=False)
+    monkeypatch.setattr(
+        parallel.os, "sched_setaffinity", lambda pid, cpus: pinned.update({pid: cpus}), raising=False
+    )
+    monkeypatch.setattr(parallel.subprocess, "Popen", _FakeProc)
+    monkeypatch.setattr(parallel.time, "sleep", lambda s: None)
+    _FakeProc.started = []
+    jobs = [(f"s{i}", tmp_path / f"s{i}", []) for i in range(3)]
+    parallel.run_parallel(jobs, max_procs=2, show=False)
+    # Two at once on the two cores; the third takes the core the first one freed.
+    assert pinned == {1000: {4}, 1001: {7}, 1002: {4}}
+    pinned.clear()
+    _FakeProc.started = []
+    parallel.run_parallel(jobs, max_procs=3, show=False)  # more processes than cores: left to the OS
+    assert pinned == {}

@@ -2,6 +2,8 @@
 
 Measured on a 2-core machine, one single-threaded process per core beats one process with two XLA
 threads (XLA gains little from its second thread at these matrix sizes); see benchmarks/bench.py.
+When no more processes run than there are cores, each is pinned to a core of its own (Linux), so
+the scheduler never stacks two on one core while another idles.
 The parent only starts the processes, shows their progress (read from each run's status.json and
 eval.csv) and reports how they ended; each seed writes its own run directory. Sweeps across machines
 belong in an engine such as Ray, not here.
@@ -9,6 +11,7 @@ belong in an engine such as Ray, not here.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
@@ -53,20 +56,22 @@ def run_parallel(jobs: list[tuple[str, Path, list[str]]], max_procs: int, show: 
     if min(max_procs, len(jobs)) > 1:
         env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + SINGLE_THREAD_XLA).strip()
     pending = list(jobs)
-    running: dict[str, tuple[subprocess.Popen, Path]] = {}
+    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    free_cores = cores if 1 < min(max_procs, len(jobs)) <= len(cores) else []
+    running: dict[str, tuple[subprocess.Popen, Path, int | None]] = {}
     finished: dict[str, tuple[int, Path]] = {}
     t0 = time.perf_counter()
     last_print = 0.0
     while pending or running:
         try:
-            _poll(pending, running, finished, max_procs, env)
+            _poll(pending, running, finished, max_procs, env, free_cores)
         except KeyboardInterrupt:
             pending.clear()
             continue
         now = time.perf_counter()
         if show and (now - last_print > 30 or not (pending or running)):
             last_print = now
-            steps = {label: _read_status(d)[1] for label, (_, d) in running.items()}
+            steps = {label: _read_status(d)[1] for label, (_, d, _) in running.items()}
             steps.update({label: _read_status(d)[1] for label, (_, d) in finished.items()})
             done = sum(steps.values())
             rate = done / (now - t0) if now > t0 else 0.0
@@ -82,13 +87,24 @@ def run_parallel(jobs: list[tuple[str, Path, list[str]]], max_procs: int, show: 
     return failed
 
 
-def _poll(pending: list, running: dict, finished: dict, max_procs: int, env: dict[str, str]) -> None:
+def _poll(
+    pending: list, running: dict, finished: dict, max_procs: int, env: dict[str, str], free_cores: list[int]
+) -> None:
+    """Start jobs while there is room, then collect finished ones (their cores go back to the pool)."""
     while pending and len(running) < max_procs:
         label, run_dir, args = pending.pop(0)
         cmd = [sys.executable, "-m", "td3.cli", "train", *args, "--quiet"]
-        running[label] = (subprocess.Popen(cmd, env=env), run_dir)
-    for label, (proc, run_dir) in list(running.items()):
+        proc = subprocess.Popen(cmd, env=env)
+        core = free_cores.pop(0) if free_cores else None
+        if core is not None:
+            # Set before the child has imported anything, so every thread it starts inherits it.
+            with contextlib.suppress(ProcessLookupError):  # it already exited: _poll collects it below
+                os.sched_setaffinity(proc.pid, {core})
+        running[label] = (proc, run_dir, core)
+    for label, (proc, run_dir, core) in list(running.items()):
         if proc.poll() is not None:
             finished[label] = (proc.returncode, run_dir)
+            if core is not None:
+                free_cores.append(core)
             del running[label]
     time.sleep(0.5)
