@@ -26,6 +26,10 @@ Method
    update per env step, policy delay 2, Adam 3e-4, replay 1e6, Gaussian exploration noise 0.1 (in
    [-1, 1] action units), target smoothing 0.2 clipped at 0.5, tau 0.005, gamma 0.99, CPU,
    seed 0. "env alone" is the same env stepped with random actions, the floor of every loop.
+   On a shared machine the speed drifts over minutes, so the training runs go in ``--rounds``
+   rounds (default 3), each running every library once, in an order rotated by one from the
+   previous round. Each ratio is taken within a round (runs a minute apart) and the table shows
+   the median over rounds with the range; a library's rate is its median over rounds.
 2. td3 update-only rate: ``jax.jit(TD3(config, obs_dim, act_dim).update, donate_argnums=0)``
    called ``--updates`` times on a fixed random batch already on the device, after warm-up; also
    with the batch as host numpy arrays (as the loop passes it, so one transfer per call), and as
@@ -617,11 +621,17 @@ def table(results: dict[str, Any], args: argparse.Namespace) -> str:
         value = (
             fmt(res["env_steps_per_s"], " env-steps/s") if "env_steps_per_s" in res else res.get("skip", "")
         )
+        if value and len(res.get("rounds", [])) > 1:
+            value += " (rounds: " + ", ".join(fmt(x) for x in res["rounds"]) + ")"
         rows.append((f"{name} training, learning phase {label}", value or res.get("error", "-")))
     for key, name in names.items():
         for lib, peer in PEERS.items():
             if f"ratio_{key}_{lib}" in r:
-                rows.append((f"ratio {name} / {peer}", fmt(r[f"ratio_{key}_{lib}"], "x", 2)))
+                value = fmt(r[f"ratio_{key}_{lib}"], "x", 2)
+                per_round = train[key].get(f"ratio_{lib}_rounds", [])
+                if len(per_round) > 1:
+                    value += f" (range {fmt(min(per_round), '', 2)}-{fmt(max(per_round), 'x', 2)})"
+                rows.append((f"ratio {name} / {peer}, median of within-round ratios", value))
     for dtype in args.dtypes:
         key, name = td3_key(dtype), names[td3_key(dtype)]
         u, lim = r["update_" + key], r["limit_" + key]
@@ -690,6 +700,53 @@ def table(results: dict[str, Any], args: argparse.Namespace) -> str:
     return "\n".join(lines)
 
 
+def training_rounds(args: argparse.Namespace, log: Callable[[str], None]) -> dict[str, Any]:
+    """Every library's training run once per round, in an order rotated each round; medians and ratios.
+
+    Per library: the median round's result plus ``rounds`` (each round's env-steps/s). Per td3 dtype
+    and peer: ``ratio_<peer>`` = the median over rounds of the within-round ratio, with its range.
+    """
+    missing = [m for m in ("stable_baselines3", "sbx", "torch") if util.find_spec(m) is None]
+    train: dict[str, Any] = {}
+    for lib in PEERS:
+        if args.no_peers:
+            train[lib] = {"skip": "skipped (--no-peers)"}
+        elif missing:
+            train[lib] = {"skip": f"not installed: {INSTALL_HINT}"}
+    if missing and not args.no_peers:
+        print(f"peers not installed ({', '.join(missing)}); to compare: {INSTALL_HINT}", file=sys.stderr)
+    names = {td3_key(d): f"td3 training run ({d} matmuls)" for d in args.dtypes}
+    names.update({lib: f"{name} training run" for lib, name in PEERS.items() if lib not in train})
+    order = list(names)
+    rounds: list[dict[str, dict[str, Any]]] = []
+    for i in range(args.rounds):
+        done: dict[str, dict[str, Any]] = {}
+        for lib in order[i % len(order) :] + order[: i % len(order)]:
+            log(f"round {i + 1}/{args.rounds}: {names[lib]}")
+            dtype = next((d for d in args.dtypes if td3_key(d) == lib), None)
+            done[lib] = run_one("td3", args, dtype=dtype) if dtype else run_one(lib, args)
+        rounds.append(done)
+    for lib in names:
+        ok = [r[lib] for r in rounds if "env_steps_per_s" in r[lib]]
+        if not ok:
+            train[lib] = rounds[-1][lib]
+            continue
+        ok.sort(key=lambda res: res["env_steps_per_s"])
+        train[lib] = {**ok[(len(ok) - 1) // 2], "rounds": [r[lib].get("env_steps_per_s") for r in rounds]}
+    for dtype in args.dtypes:
+        key = td3_key(dtype)
+        for lib in PEERS:
+            ratios = [
+                r[key]["env_steps_per_s"] / r[lib]["env_steps_per_s"]
+                for r in rounds
+                if lib in r and "env_steps_per_s" in r[key] and "env_steps_per_s" in r[lib]
+            ]
+            if ratios:
+                train[key][f"ratio_{lib}"] = statistics.median(ratios)
+                train[key][f"ratio_{lib}_rounds"] = ratios
+    return train
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="Ant-v5", help="Gymnasium id (default Ant-v5)")
@@ -698,6 +755,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--warmup", type=int, default=200, help="learning steps W before the window (JIT)")
     p.add_argument("--updates", type=int, default=300, help="updates per timing of the update-only rate")
     p.add_argument("--scan", type=int, default=50, help="updates per lax.scan call")
+    p.add_argument("--rounds", type=int, default=3, help="training rounds, each library once a round")
     p.add_argument("--seeds-parallel", type=int, default=0, metavar="K", help="also run K td3 seeds at once")
     p.add_argument("--buffer-rss", action="store_true", help="peak RSS of a full 1M-transition buffer")
     p.add_argument("--no-peers", action="store_true", help="skip SB3 and SBX")
@@ -715,8 +773,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.worker:
         run_worker(args)
         return 0
-    if args.start_steps < BATCH or args.warmup < 1 or args.steps < 1:
-        p.error(f"need --start-steps >= {BATCH} (the batch size), --warmup >= 1 and --steps >= 1")
+    if args.start_steps < BATCH or args.warmup < 1 or args.steps < 1 or args.rounds < 1:
+        p.error(f"need --start-steps >= {BATCH} (the batch size), --warmup, --steps and --rounds >= 1")
     args.dtypes = [d.strip() for d in args.matmul_dtypes.split(",") if d.strip()]
     if not args.dtypes or any(d not in MATMUL_DTYPES for d in args.dtypes):
         p.error(f"--matmul-dtypes takes float32 and/or bfloat16, got {args.matmul_dtypes!r}")
@@ -736,28 +794,14 @@ def main(argv: list[str] | None = None) -> int:
 
     log(f"{args.env}: obs {obs_dim}, act {act_dim}; env alone")
     results["env_alone"] = bench_env_alone(args.env, max(args.steps, 1000))
-    train: dict[str, Any] = {}
-    for dtype in args.dtypes:
-        log(f"td3 training run ({dtype} matmuls)")
-        train[td3_key(dtype)] = run_one("td3", args, dtype=dtype)
-    missing = [m for m in ("stable_baselines3", "sbx", "torch") if util.find_spec(m) is None]
-    for lib, name in PEERS.items():
-        if args.no_peers:
-            train[lib] = {"skip": "skipped (--no-peers)"}
-        elif missing:
-            train[lib] = {"skip": f"not installed: {INSTALL_HINT}"}
-        else:
-            log(f"{name} training run")
-            train[lib] = run_one(lib, args)
-    if missing and not args.no_peers:
-        print(f"peers not installed ({', '.join(missing)}); to compare: {INSTALL_HINT}", file=sys.stderr)
+    train = training_rounds(args, log)
     results["train"] = train
     for dtype in args.dtypes:
         key = td3_key(dtype)
         rate = train[key].get("env_steps_per_s")
         for lib in PEERS:
-            if rate and "env_steps_per_s" in train[lib]:
-                results[f"ratio_{key}_{lib}"] = rate / train[lib]["env_steps_per_s"]
+            if f"ratio_{lib}" in train[key]:
+                results[f"ratio_{key}_{lib}"] = train[key][f"ratio_{lib}"]
         log(f"td3 update-only rate ({dtype})")
         results["update_" + key] = bench_update(obs_dim, act_dim, args.updates, args.scan, dtype)
         log(f"matmul rates, machine limit ({dtype})")
