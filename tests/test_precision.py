@@ -1,6 +1,7 @@
 """The bfloat16 matmul switch: inputs rounded to 8 mantissa bits, sums in float32, both directions."""
 
 import re
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -79,7 +80,7 @@ def test_bfloat16_update_tracks_float32_and_repeats_bit_for_bit() -> None:
 
 def _cpu_has_bfloat16_matmul() -> bool:
     try:
-        flags = open("/proc/cpuinfo").read()
+        flags = Path("/proc/cpuinfo").read_text()
     except OSError:
         return False
     return jax.default_backend() == "cpu" and ("avx512_bf16" in flags or "amx_bf16" in flags)
