@@ -73,6 +73,7 @@ def test_help_documents_every_field_with_its_default() -> None:
             "must be <= buffer_size",
         ),
         (["train", "--resume", "no/such/dir"], "run directory no/such/dir does not exist"),
+        (["train", "--resume", "some/run", "--seeds", "0-1"], "drop ENV_ID, --set, --out and --seeds"),
         (["eval", "no/such/dir"], "run directory no/such/dir does not exist"),
         (["video", "no/such/dir"], "does not exist"),
         (["plot", "no/such/dir"], "no/such/dir"),

@@ -30,6 +30,7 @@ def test_train_seeds_in_parallel(tmp_path) -> None:
         assert json.loads((run / "status.json").read_text())["status"] == "complete"
         assert json.loads((run / "config.json").read_text())["seed"] == seed
         assert (run / "eval.csv").read_text().count("\n") == 4  # header + steps 0, 200, 300
+        assert (run / "curve.png").exists() and not (run / "video.mp4").exists()  # --no-video reached it
     returns = [
         [line.split(",")[1] for line in (tmp_path / f"s{seed}" / "eval.csv").read_text().splitlines()[1:]]
         for seed in (3, 4)

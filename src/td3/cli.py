@@ -84,15 +84,15 @@ def train(
 
     with _user_errors():
         if resume is not None:
-            if env_id is not None or set_ or out is not None:
-                _usage_error("--resume continues a run as configured; drop ENV_ID, --set and --out")
+            if env_id is not None or set_ or out is not None or seeds is not None:
+                _usage_error("--resume continues a run as configured; drop ENV_ID, --set, --out and --seeds")
             result = resume_run(resume, steps=steps, progress=not quiet)
         else:
             if env_id is None:
                 _usage_error("give an ENV_ID to train on (e.g. td3 train Pendulum-v1), or --resume DIR")
             config = make_preset(preset, env_id, **parse_overrides(set_ or []))
             if seeds is not None:
-                failed = _train_seeds(env_id, seeds, steps, preset, set_ or [], out, jobs, quiet)
+                failed = _train_seeds(env_id, seeds, steps, preset, set_ or [], out, jobs, quiet, video)
                 raise typer.Exit(1 if failed else 0)
             result = train_run(
                 env_id,
@@ -139,6 +139,7 @@ def _train_seeds(
     out: Path | None,
     jobs: int,
     quiet: bool,
+    video: bool,
 ) -> int:
     """Start one ``td3 train`` per seed (validated here first, so bad input fails once, up front)."""
     from td3.envs import make_env
@@ -154,6 +155,7 @@ def _train_seeds(
         args = [env_id, "--seed", str(s), "--preset", preset, "--out", str(run_dir)]
         args += ["--steps", str(steps)] if steps is not None else []
         args += [x for pair in sets for x in ("--set", pair)]
+        args += [] if video else ["--no-video"]
         job_list.append((f"s{s}", run_dir, args))
     return run_parallel(job_list, max_procs=jobs, show=not quiet)
 
