@@ -715,7 +715,8 @@ def training_rounds(args: argparse.Namespace, log: Callable[[str], None]) -> dic
             train[lib] = {"skip": f"not installed: {INSTALL_HINT}"}
     if missing and not args.no_peers:
         print(f"peers not installed ({', '.join(missing)}); to compare: {INSTALL_HINT}", file=sys.stderr)
-    names = {td3_key(d): f"td3 training run ({d} matmuls)" for d in args.dtypes}
+    dtype_of = {td3_key(d): d for d in args.dtypes}
+    names = {key: f"td3 training run ({d} matmuls)" for key, d in dtype_of.items()}
     names.update({lib: f"{name} training run" for lib, name in PEERS.items() if lib not in train})
     order = list(names)
     rounds: list[dict[str, dict[str, Any]]] = []
@@ -723,8 +724,7 @@ def training_rounds(args: argparse.Namespace, log: Callable[[str], None]) -> dic
         done: dict[str, dict[str, Any]] = {}
         for lib in order[i % len(order) :] + order[: i % len(order)]:
             log(f"round {i + 1}/{args.rounds}: {names[lib]}")
-            dtype = next((d for d in args.dtypes if td3_key(d) == lib), None)
-            done[lib] = run_one("td3", args, dtype=dtype) if dtype else run_one(lib, args)
+            done[lib] = run_one("td3", args, dtype=dtype_of[lib]) if lib in dtype_of else run_one(lib, args)
         rounds.append(done)
     for lib in names:
         ok = [r[lib] for r in rounds if "env_steps_per_s" in r[lib]]

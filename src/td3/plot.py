@@ -54,7 +54,7 @@ class Run:
     steps: np.ndarray
     returns: np.ndarray
     episodes: set[int]
-    setting: str = ""  # the preset and the fields changed from it; the line's label
+    setting: str  # the preset and the fields changed from it; the line's label
 
 
 def setting_label(record: dict) -> str:
@@ -136,7 +136,7 @@ def curve(runs: Sequence[Run]) -> Curve:
     if common.size == 0:
         dirs = ", ".join(str(r.path) for r in runs)
         raise RunDirError(
-            f"runs of {first.env_name} ({first.setting or first.preset}) share no evaluation step ({dirs}); "
+            f"runs of {first.env_name} ({first.setting}) share no evaluation step ({dirs}); "
             "give them the same eval_every"
         )
     # The last row for a step wins (a resumed run may have re-evaluated it).
@@ -150,9 +150,7 @@ def curve(runs: Sequence[Run]) -> Curve:
     else:
         half = t975(n - 1) * table.std(axis=0, ddof=1) / math.sqrt(n)
         low, high, band = mean - half, mean + half, "band: 95% t-interval of the mean"
-    return Curve(
-        first.env_name, first.setting or first.preset, [r.seed for r in runs], common, mean, low, high, band
-    )
+    return Curve(first.env_name, first.setting, [r.seed for r in runs], common, mean, low, high, band)
 
 
 def format_steps(x: float, _pos: object = None) -> str:
