@@ -24,6 +24,9 @@ from td3.errors import ConfigError
         ({"actor_lr": float("nan")}, r"actor_lr must be a finite number"),
         ({"matmul_dtype": "float16"}, r"matmul_dtype must be one of float32, bfloat16, got 'float16'"),
         ({"matmul_dtype": 16}, r"matmul_dtype must be a string"),
+        ({"update_every": 0}, r"update_every must be >= 1, got 0"),
+        ({"overlap_updates": True}, r"overlap_updates needs rounds .*: set update_every > 1 too"),
+        ({"update_every": 10, "overlap_updates": 1}, r"overlap_updates must be true or false, got 1"),
     ],
 )
 def test_invalid_settings_raise_with_the_fix(changes: dict, message: str) -> None:
@@ -63,6 +66,9 @@ def test_overrides_parse_to_the_field_types() -> None:
     values = parse_overrides(["tau=0.01", "batch_size=128", "hidden_sizes=64,64", "start_steps=1_000"])
     assert values == {"tau": 0.01, "batch_size": 128, "hidden_sizes": (64, 64), "start_steps": 1000}
     assert preset("paper", None, **values).hidden_sizes == (64, 64)
+    values = parse_overrides(["update_every=10", "overlap_updates=true"])
+    assert values == {"update_every": 10, "overlap_updates": True}
+    assert parse_overrides(["overlap_updates=No"]) == {"overlap_updates": False}
 
 
 @pytest.mark.parametrize(
@@ -72,6 +78,7 @@ def test_overrides_parse_to_the_field_types() -> None:
         ("batch_size=big", r"batch_size must be an integer, got 'big'"),
         ("tau=fast", r"tau must be a number, got 'fast'"),
         ("hidden_sizes=a,b", r"hidden_sizes must be a comma-separated list of integers"),
+        ("overlap_updates=maybe", r"overlap_updates must be true or false, got 'maybe'"),
         ("tau", r"--set expects field=value"),
     ],
 )

@@ -47,6 +47,20 @@ def test_sampling_matches_the_plain_buffer(capacity: int, n: int) -> None:
         np.testing.assert_array_equal(getattr(batch, field), expected, err_msg=field)
 
 
+def test_rounds_of_batches_match_the_plain_buffer() -> None:
+    # update_every > 1 draws a round's mini-batches at once: (rounds, batch) indices, same rows.
+    buf, plain = ReplayBuffer(50, 3, 2), PlainBuffer(50)
+    for obs, act, rew, nxt, term, trunc in _episodes(333, seed=3):
+        buf.add(obs, act, rew, nxt, term, trunc)
+        plain.add(obs, act, rew, nxt, float(term))
+    batch = buf.sample(np.random.default_rng(2), 40, rounds=6)
+    idx = np.random.default_rng(2).integers(0, len(buf), size=(6, 40))
+    assert batch.obs.shape == (6, 40, 3) and batch.reward.shape == (6, 40)
+    for k, field in enumerate(("obs", "action", "reward", "next_obs", "terminated")):
+        expected = np.asarray([[plain.rows[i][k] for i in row] for row in idx], np.float32)
+        np.testing.assert_array_equal(getattr(batch, field), expected, err_msg=field)
+
+
 def test_each_observation_is_stored_once() -> None:
     buf = ReplayBuffer(1000, 3, 2)
     for row in _episodes(1000, seed=0):

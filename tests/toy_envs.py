@@ -20,6 +20,7 @@ class RecordingEnv(gym.Env):
         self.action_space = gym.spaces.Box(np.asarray(low, np.float32), np.asarray(high, np.float32))
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float32)
         self.received: list[np.ndarray] = []
+        self.seen: list[np.ndarray] = []  # the observation each action was taken at
         self.nan_at, self.horizon, self.t, self.total = nan_at, horizon, 0, 0
         self.inf_reward_at = inf_reward_at
         self.pos = np.zeros(2, np.float32)
@@ -32,6 +33,7 @@ class RecordingEnv(gym.Env):
 
     def step(self, action):
         self.received.append(np.asarray(action, np.float64).copy())
+        self.seen.append(self.pos.copy())
         self.t += 1
         self.total += 1
         self.pos = (self.pos + 0.1 * np.asarray(action, np.float32)).astype(np.float32)

@@ -47,6 +47,16 @@ class TD3Config:
         "float32",
         "matmul input precision: float32, or bfloat16 (mixed precision; params and sums stay float32)",
     )
+    update_every: int = _f(
+        1,
+        "env steps per round of updates: every update_every steps, that many updates run in one call "
+        "(Spinning Up's update_every); 1 = the paper, one update after each step",
+    )
+    overlap_updates: bool = _f(
+        False,
+        "with update_every > 1: the env collects the next round while this round's updates run, acting "
+        "with the actor from before them (one round older)",
+    )
 
     def __post_init__(self) -> None:
         _check_types(self)
@@ -91,6 +101,8 @@ def _check_types(cfg: TD3Config) -> None:
             ok = isinstance(value, int) and not isinstance(value, bool)
         elif tp is str:
             ok = isinstance(value, str)
+        elif tp is bool:
+            ok = isinstance(value, bool)
         elif typing.get_origin(tp) is tuple:
             ok = (
                 isinstance(value, tuple)
@@ -135,6 +147,11 @@ def _check_ranges(c: TD3Config) -> None:
     need(
         c.matmul_dtype in MATMUL_DTYPES,
         f"matmul_dtype must be one of {', '.join(MATMUL_DTYPES)}, got {c.matmul_dtype!r}",
+    )
+    need(c.update_every >= 1, f"update_every must be >= 1, got {c.update_every}")
+    need(
+        c.update_every > 1 or not c.overlap_updates,
+        "overlap_updates needs rounds of updates to overlap: set update_every > 1 too (e.g. 10)",
     )
 
 
@@ -195,6 +212,9 @@ def parse_overrides(pairs: list[str] | tuple[str, ...]) -> dict[str, Any]:
     return out
 
 
+_BOOLS = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
+
+
 def _parse_value(name: str, tp: Any, raw: str) -> Any:
     try:
         if tp is int:
@@ -203,6 +223,8 @@ def _parse_value(name: str, tp: Any, raw: str) -> Any:
             return float(raw)
         if tp is str:
             return raw
+        if tp is bool and raw.lower() in _BOOLS:
+            return _BOOLS[raw.lower()]
         if typing.get_origin(tp) is tuple or isinstance(tp, types.GenericAlias):
             return tuple(int(v) for v in raw.replace("x", ",").split(",") if v.strip())
     except ValueError:

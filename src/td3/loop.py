@@ -24,6 +24,7 @@ from typing import Any
 
 import gymnasium as gym
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from td3 import checkpoint, rundir
@@ -32,6 +33,7 @@ from td3.envs import EnvLike, env_name, make_env, space_info
 from td3.errors import CheckpointError, ConfigError, EnvError, NonFiniteError
 from td3.evaluate import evaluate
 from td3.logs import Progress, RunLogger
+from td3.networks import act_on_host, actor_on_host
 from td3.policy import Policy, train_state_from
 from td3.replay import ReplayBuffer
 from td3.update import TD3, Batch, TrainState
@@ -48,6 +50,18 @@ def _update_and_act(
     """One update (steps 4-15), then pi(s) for the next env step with the updated actor: one dispatch."""
     state, metrics = agent.update(state, batch)
     return state, metrics, agent.act(state.actor, obs)
+
+
+@functools.partial(jax.jit, static_argnums=0, donate_argnums=1)
+def _update_round(
+    agent: TD3, state: TrainState, batches: Batch
+) -> tuple[TrainState, dict[str, jax.Array], Any]:
+    """A round of update_every updates (steps 4-15 each) in one call: lax.scan over the batches.
+
+    Also returns a copy of the new actor that outlives the next round's donated state.
+    """
+    state, metrics = jax.lax.scan(agent.update, state, batches)
+    return state, metrics, jax.tree.map(jnp.copy, state.actor)
 
 
 EVAL_SEED_OFFSET = 100  # the eval env is seeded seed + 100, as in the authors' code
@@ -75,6 +89,8 @@ class Carry:
     t: int = 0  # env steps done
     elapsed: float = 0.0  # wall seconds spent, over all sessions of the run
     episodes_done: int = 0
+    # update_every > 1: the actor that explores, as host arrays (act_on_host); None otherwise.
+    acting: list[tuple[np.ndarray, np.ndarray]] | None = None
 
 
 @dataclass
@@ -217,6 +233,7 @@ class _Run:
         n_eval = min(config.eval_episodes, MAX_PARALLEL_EVAL_ENVS)
         self.eval_envs = [_eval_env(env_like) for _ in range(n_eval)]
         self._update_and_act = functools.partial(_update_and_act, self.agent)
+        self._update_round = functools.partial(_update_round, self.agent)
         self._act = functools.partial(_act, self.agent)
 
     # -- state -------------------------------------------------------------------------------
@@ -229,7 +246,8 @@ class _Run:
         obs, _ = self.env.reset(seed=reset_seed)
         obs = np.asarray(obs, np.float32)
         _check_finite(obs, 0.0, 0)
-        return Carry(state, buffer, rng, Episode(reset_seed, obs))
+        acting = actor_on_host(state.actor) if self.config.update_every > 1 else None
+        return Carry(state, buffer, rng, Episode(reset_seed, obs), acting=acting)
 
     def _save(self, carry: Carry) -> None:
         episode = carry.episode
@@ -239,6 +257,8 @@ class _Run:
             "replay": carry.buffer.arrays(),
             "episode": {"actions": actions, "obs": episode.obs},
         }
+        if carry.acting is not None:
+            groups["acting"] = _acting_arrays(carry.acting)
         meta = {
             "rng": carry.rng.bit_generator.state,
             "episode": {"reset_seed": episode.reset_seed, "return": episode.ret},
@@ -264,6 +284,8 @@ class _Run:
                 float(meta["elapsed_s"]),
                 int(meta["episodes_done"]),
             )
+            if self.config.update_every > 1:
+                carry.acting = _acting_from(groups["acting"], actor_on_host(state.actor))
         except (KeyError, ValueError, TypeError) as err:
             raise CheckpointError(f"checkpoint in {self.run_dir} is inconsistent ({err})") from None
         if buffer.obs.shape[1] != self.agent.obs_dim or buffer.capacity != self.config.buffer_size:
@@ -349,12 +371,18 @@ class _Run:
         rng, buffer = carry.rng, carry.buffer
         updates = int(carry.state.step)  # host mirror of state.step: no device sync per step
         ahead: jax.Array | None = None  # pi(s) for the current obs, computed before the last update ran
+        # overlap_updates: the actor after the latest round, which explores once the next round is queued.
+        # It equals state.actor whenever a checkpoint is written, so it is not saved.
+        newest_actor: Any = jax.device_get(carry.state.actor) if c.overlap_updates else None
         while carry.t < steps:
             t, episode = carry.t, carry.episode
             if t < c.start_steps:
                 action = rng.uniform(-1.0, 1.0, act_dim).astype(np.float32)
             else:
-                mean = ahead if ahead is not None else self._act(carry.state.actor, episode.obs)
+                if carry.acting is not None:  # update_every > 1: act on the host, never behind a round
+                    mean = act_on_host(carry.acting, episode.obs)
+                else:
+                    mean = ahead if ahead is not None else self._act(carry.state.actor, episode.obs)
                 noise = rng.normal(0.0, c.expl_noise, act_dim)
                 action = np.clip(np.asarray(mean) + noise, -1.0, 1.0).astype(np.float32)
             ahead = None
@@ -374,7 +402,21 @@ class _Run:
                 obs = np.asarray(obs, np.float32)
                 _check_finite(obs, 0.0, t)
                 carry.episode = Episode(reset_seed, obs)
-            if t > c.start_steps and len(buffer) >= c.batch_size:
+            learning = t > c.start_steps and len(buffer) >= c.batch_size
+            if learning and c.update_every > 1:
+                if t % c.update_every == 0:
+                    # update_every updates in one call (Spinning Up's schedule; off by default), each on
+                    # its own mini-batch drawn now (step 4), dispatched asynchronously.
+                    batches = buffer.sample(rng, c.batch_size, rounds=c.update_every)
+                    carry.state, m, new_actor = self._update_round(carry.state, batches)
+                    updates += c.update_every
+                    metrics.append(m)
+                    if c.overlap_updates:
+                        # Explore with the previous round's actor while this round runs on the device.
+                        carry.acting, newest_actor = actor_on_host(newest_actor), new_actor
+                    else:
+                        carry.acting = actor_on_host(new_actor)  # waits for the round
+            elif learning:
                 batch = buffer.sample(rng, c.batch_size)  # step 4
                 early = None
                 if (updates + 1) % c.policy_delay:
@@ -416,6 +458,24 @@ def _eval_env(env_like: EnvLike) -> Any:
                 "pass a factory instead, e.g. train(lambda: MyEnv(), ...)"
             ) from None
     return make_env(env_like)
+
+
+def _acting_arrays(layers: list[tuple[np.ndarray, np.ndarray]]) -> dict[str, np.ndarray]:
+    out = {}
+    for i, (kernel, bias) in enumerate(layers):
+        out[f"kernel_{i}"], out[f"bias_{i}"] = kernel, bias
+    return out
+
+
+def _acting_from(
+    arrays: dict[str, np.ndarray], like: list[tuple[np.ndarray, np.ndarray]]
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The exploring actor from a checkpoint, checked against the shapes of the run's actor."""
+    layers = [(arrays[f"kernel_{i}"], arrays[f"bias_{i}"]) for i in range(len(like))]
+    for (kernel, bias), (want_k, want_b) in zip(layers, like, strict=True):
+        if kernel.shape != want_k.shape or bias.shape != want_b.shape or kernel.dtype != np.float32:
+            raise ValueError("the exploring actor's arrays do not match the actor")
+    return layers
 
 
 def _mean_metrics(metrics: list[dict[str, jax.Array]]) -> dict[str, float]:

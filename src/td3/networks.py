@@ -12,6 +12,7 @@ from collections.abc import Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 def matmul(x: jax.Array, kernel: jax.Array, dtype: str = "float32") -> jax.Array:
@@ -102,6 +103,29 @@ class Actor(nn.Module):
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
         return jnp.tanh(MLP(self.hidden_sizes, self.act_dim, self.matmul_dtype)(obs))
+
+
+def actor_on_host(params: dict) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The Actor's layers as host numpy (kernel, bias) pairs, in order, for ``act_on_host``."""
+    layers = jax.device_get(params)["params"]["MLP_0"]
+    return [
+        (np.asarray(layers[f"Linear_{i}"]["kernel"]), np.asarray(layers[f"Linear_{i}"]["bias"]))
+        for i in range(len(layers))
+    ]
+
+
+def act_on_host(layers: list[tuple[np.ndarray, np.ndarray]], obs: np.ndarray) -> np.ndarray:
+    """pi_phi(s) in numpy float32: the Actor's forward pass without a device call.
+
+    Used for exploration when update_every > 1, so that acting never waits behind a round of updates
+    queued on the device. Matches ``Actor.apply`` to float32 rounding (bfloat16 runs act in float32 here).
+    """
+    x = obs
+    for i, (kernel, bias) in enumerate(layers):
+        x = x @ kernel + bias
+        if i < len(layers) - 1:
+            x = np.maximum(x, 0.0)
+    return np.tanh(x)
 
 
 class Critics(nn.Module):

@@ -80,13 +80,16 @@ class ReplayBuffer:
         self.pos = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
-    def sample(self, rng: np.random.Generator, batch_size: int) -> Batch:
-        """Step 4: a mini-batch drawn uniformly, with replacement, from what is stored."""
-        idx = rng.integers(0, self.size, size=batch_size)
+    def sample(self, rng: np.random.Generator, batch_size: int, rounds: int | None = None) -> Batch:
+        """Step 4: a mini-batch drawn uniformly, with replacement, from what is stored.
+
+        With ``rounds``, that many mini-batches in one draw, stacked on a leading axis.
+        """
+        idx = rng.integers(0, self.size, size=batch_size if rounds is None else (rounds, batch_size))
         nxt = self.next_row[idx]
         next_obs = self.obs[np.maximum(nxt, 0)]
-        ends = np.flatnonzero(nxt < 0)  # episode ends: s' is in final_obs (a few rows per batch)
-        if ends.size:
+        ends = nxt < 0  # episode ends: s' is in final_obs (a few rows per batch)
+        if ends.any():
             next_obs[ends] = self.final_obs[-1 - nxt[ends]]
         return Batch(
             self.obs[self.obs_row[idx]], self.action[idx], self.reward[idx], next_obs, self.terminated[idx]
