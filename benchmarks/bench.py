@@ -174,12 +174,41 @@ class Phases:
 # -- workers (each runs in its own subprocess) -----------------------------------------------------
 
 
+@dataclass(frozen=True)
+class Variant:
+    """A td3 setting the benchmark trains: matmul dtype and update schedule (rounds, overlap)."""
+
+    dtype: str = "float32"
+    update_every: int = 1
+    overlap: bool = False
+
+    @property
+    def key(self) -> str:
+        """Result key: "td3" (float32, the paper's schedule), "td3_bf16", "td3_bf16_overlap10", ..."""
+        key = "td3" if self.dtype == "float32" else "td3_bf16"
+        if self.update_every > 1:
+            key += f"_{'overlap' if self.overlap else 'rounds'}{self.update_every}"
+        return key
+
+    @property
+    def label(self) -> str:
+        text = f"td3 ({self.dtype} matmuls"
+        if self.update_every > 1:
+            text += f", update_every={self.update_every}" + (", overlap" if self.overlap else "")
+        return text + ")"
+
+    def cli(self) -> list[str]:
+        return ["--dtype", self.dtype, "--update-every", str(self.update_every)] + (
+            ["--overlap"] if self.overlap else []
+        )
+
+
 def worker_td3(
     env_id: str,
     ph: Phases,
     seed: int,
     barrier: Callable[[], None] | None = None,
-    matmul_dtype: str = "float32",
+    variant: Variant = Variant(),
 ) -> dict[str, Any]:
     """td3.train, unmodified, on a StepClock-wrapped env; returns the learning-phase window."""
     import td3
@@ -205,7 +234,9 @@ def worker_td3(
         eval_every=ph.total + 1,
         eval_episodes=1,
         checkpoint_every=0,
-        matmul_dtype=matmul_dtype,
+        matmul_dtype=variant.dtype,
+        update_every=variant.update_every,
+        overlap_updates=variant.overlap,
     )
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="td3-bench-") as tmp:
@@ -310,7 +341,8 @@ def run_worker(args: argparse.Namespace) -> None:
     ph = Phases(args.start_steps, args.warmup, args.steps)
     if args.worker == "td3":
         barrier = file_barrier(args.barrier, args.parties, str(args.seed)) if args.barrier else None
-        result = worker_td3(args.env, ph, args.seed, barrier, args.dtype or "float32")
+        variant = Variant(args.dtype or "float32", args.update_every or 1, bool(args.overlap))
+        result = worker_td3(args.env, ph, args.seed, barrier, variant)
     elif args.worker in PEERS:
         result = worker_peer(args.worker, args.env, ph, args.seed)
     else:
@@ -326,7 +358,7 @@ def spawned(
     cpu: int | None = None,
     single_thread: bool = False,
     barrier: tuple[str, int] | None = None,
-    dtype: str | None = None,
+    variant: Variant | None = None,
 ) -> Iterator[Callable[[], dict[str, Any]]]:
     """Start this script as a worker; yields ``wait()`` returning its result (or ``{"error": ...}``)."""
     fd, result = tempfile.mkstemp(prefix=f"bench-{kind}-", suffix=".json")
@@ -338,8 +370,8 @@ def spawned(
         cmd += ["--cpu", str(cpu)]
     if barrier is not None:
         cmd += ["--barrier", barrier[0], "--parties", str(barrier[1])]
-    if dtype is not None:
-        cmd += ["--dtype", dtype]
+    if variant is not None:
+        cmd += variant.cli()
     env = dict(os.environ)
     if single_thread:
         env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + SINGLE_THREAD_XLA).strip()
@@ -561,8 +593,8 @@ def bench_limit(obs_dim: int, act_dim: int, dtype: str = "float32") -> dict[str,
 
 
 def td3_key(dtype: str) -> str:
-    """Result key of td3 with this matmul dtype: "td3" (float32) or "td3_bf16"."""
-    return "td3" if dtype == "float32" else "td3_bf16"
+    """Result key of td3 with this matmul dtype and the paper's schedule: "td3" or "td3_bf16"."""
+    return Variant(dtype).key
 
 
 # -- report ----------------------------------------------------------------------------------------
@@ -614,7 +646,7 @@ def table(results: dict[str, Any], args: argparse.Namespace) -> str:
     rows: list[tuple[str, str]] = []
     train = r["train"]
     label = f"(N={args.steps} after S={args.start_steps} random + W={args.warmup} warm-up)"
-    names = {td3_key(d): f"td3 ({d} matmuls)" for d in args.dtypes}
+    names = {v.key: v.label for v in args.variants}
     rows.append((f"{args.env} env alone, random actions", fmt(r["env_alone"]["env_steps_per_s"], " steps/s")))
     for lib, name in (*names.items(), *PEERS.items()):
         res = train.get(lib, {})
@@ -633,7 +665,7 @@ def table(results: dict[str, Any], args: argparse.Namespace) -> str:
                     value += f" (range {fmt(min(per_round), '', 2)}-{fmt(max(per_round), 'x', 2)})"
                 rows.append((f"ratio {name} / {peer}, median of within-round ratios", value))
     for dtype in args.dtypes:
-        key, name = td3_key(dtype), names[td3_key(dtype)]
+        key, name = td3_key(dtype), Variant(dtype).label
         u, lim = r["update_" + key], r["limit_" + key]
         rate = u["updates_per_s"]
         rows.append(
@@ -682,7 +714,7 @@ def table(results: dict[str, Any], args: argparse.Namespace) -> str:
         )
         if "buffer_nbytes_mb" in b:
             rows.append(("  of which the buffer's arrays", fmt(b["buffer_nbytes_mb"], " MB")))
-    for key, name in names.items():
+    for key, name in ((td3_key(d), Variant(d).label) for d in args.dtypes):
         if "parallel_" + key not in r:
             continue
         p = r["parallel_" + key]
@@ -703,7 +735,7 @@ def table(results: dict[str, Any], args: argparse.Namespace) -> str:
 def training_rounds(args: argparse.Namespace, log: Callable[[str], None]) -> dict[str, Any]:
     """Every library's training run once per round, in an order rotated each round; medians and ratios.
 
-    Per library: the median round's result plus ``rounds`` (each round's env-steps/s). Per td3 dtype
+    Per library: the median round's result plus ``rounds`` (each round's env-steps/s). Per td3 variant
     and peer: ``ratio_<peer>`` = the median over rounds of the within-round ratio, with its range.
     """
     missing = [m for m in ("stable_baselines3", "sbx", "torch") if util.find_spec(m) is None]
@@ -715,8 +747,8 @@ def training_rounds(args: argparse.Namespace, log: Callable[[str], None]) -> dic
             train[lib] = {"skip": f"not installed: {INSTALL_HINT}"}
     if missing and not args.no_peers:
         print(f"peers not installed ({', '.join(missing)}); to compare: {INSTALL_HINT}", file=sys.stderr)
-    dtype_of = {td3_key(d): d for d in args.dtypes}
-    names = {key: f"td3 training run ({d} matmuls)" for key, d in dtype_of.items()}
+    variant_of = {v.key: v for v in args.variants}
+    names = {key: f"{v.label} training run" for key, v in variant_of.items()}
     names.update({lib: f"{name} training run" for lib, name in PEERS.items() if lib not in train})
     order = list(names)
     rounds: list[dict[str, dict[str, Any]]] = []
@@ -724,7 +756,8 @@ def training_rounds(args: argparse.Namespace, log: Callable[[str], None]) -> dic
         done: dict[str, dict[str, Any]] = {}
         for lib in order[i % len(order) :] + order[: i % len(order)]:
             log(f"round {i + 1}/{args.rounds}: {names[lib]}")
-            done[lib] = run_one("td3", args, dtype=dtype_of[lib]) if lib in dtype_of else run_one(lib, args)
+            v = variant_of.get(lib)
+            done[lib] = run_one("td3", args, variant=v) if v else run_one(lib, args)
         rounds.append(done)
     for lib in names:
         ok = [r[lib] for r in rounds if "env_steps_per_s" in r[lib]]
@@ -733,8 +766,7 @@ def training_rounds(args: argparse.Namespace, log: Callable[[str], None]) -> dic
             continue
         ok.sort(key=lambda res: res["env_steps_per_s"])
         train[lib] = {**ok[(len(ok) - 1) // 2], "rounds": [r[lib].get("env_steps_per_s") for r in rounds]}
-    for dtype in args.dtypes:
-        key = td3_key(dtype)
+    for key in variant_of:
         for lib in PEERS:
             ratios = [
                 r[key]["env_steps_per_s"] / r[lib]["env_steps_per_s"]
@@ -764,11 +796,19 @@ def main(argv: list[str] | None = None) -> int:
         default="float32,bfloat16",
         help="td3's matmul_dtype settings to measure, comma-separated (default: float32,bfloat16)",
     )
+    p.add_argument(
+        "--update-every",
+        type=int,
+        default=10,
+        metavar="K",
+        help="also train each dtype with update_every=K and overlap_updates (default 10; 0 = don't)",
+    )
     p.add_argument("--json", type=Path, help="also write the figures as JSON here")
     for hidden in ("--worker", "--result", "--barrier", "--dtype"):  # internal: a subprocess's job
         p.add_argument(hidden, help=argparse.SUPPRESS)
     for hidden in ("--seed", "--cpu", "--parties"):
         p.add_argument(hidden, help=argparse.SUPPRESS, type=int)
+    p.add_argument("--overlap", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.worker:
         run_worker(args)
@@ -778,6 +818,11 @@ def main(argv: list[str] | None = None) -> int:
     args.dtypes = [d.strip() for d in args.matmul_dtypes.split(",") if d.strip()]
     if not args.dtypes or any(d not in MATMUL_DTYPES for d in args.dtypes):
         p.error(f"--matmul-dtypes takes float32 and/or bfloat16, got {args.matmul_dtypes!r}")
+    if args.update_every < 0 or args.update_every == 1:
+        p.error(f"--update-every takes 0 (off) or K >= 2, got {args.update_every}")
+    args.variants = [Variant(d) for d in args.dtypes]
+    if args.update_every:
+        args.variants += [Variant(d, args.update_every, overlap=True) for d in args.dtypes]
 
     t_begin = time.perf_counter()
     command = "python " + " ".join(shlex.quote(a) for a in [os.path.relpath(__file__), *sys.argv[1:]])
@@ -796,12 +841,13 @@ def main(argv: list[str] | None = None) -> int:
     results["env_alone"] = bench_env_alone(args.env, max(args.steps, 1000))
     train = training_rounds(args, log)
     results["train"] = train
+    for variant in args.variants:
+        for lib in PEERS:
+            if f"ratio_{lib}" in train[variant.key]:
+                results[f"ratio_{variant.key}_{lib}"] = train[variant.key][f"ratio_{lib}"]
     for dtype in args.dtypes:
         key = td3_key(dtype)
         rate = train[key].get("env_steps_per_s")
-        for lib in PEERS:
-            if f"ratio_{lib}" in train[key]:
-                results[f"ratio_{key}_{lib}"] = train[key][f"ratio_{lib}"]
         log(f"td3 update-only rate ({dtype})")
         results["update_" + key] = bench_update(obs_dim, act_dim, args.updates, args.scan, dtype)
         log(f"matmul rates, machine limit ({dtype})")
@@ -821,12 +867,13 @@ def main(argv: list[str] | None = None) -> int:
             print(f"warning: {k} processes on {len(os.sched_getaffinity(0))} cores", file=sys.stderr)
         for dtype in args.dtypes:
             log(f"td3, 1 single-threaded process ({dtype})")
-            one = run_one("td3", args, cpu=0, single_thread=True, dtype=dtype)
+            v1 = Variant(dtype)
+            one = run_one("td3", args, cpu=0, single_thread=True, variant=v1)
             log(f"td3, {k} single-threaded processes at once ({dtype})")
             with contextlib.ExitStack() as stack:
                 folder = stack.enter_context(tempfile.TemporaryDirectory(prefix="bench-barrier-"))
                 runs = [
-                    spawned("td3", args, seed=i, cpu=i, single_thread=True, barrier=(folder, k), dtype=dtype)
+                    spawned("td3", args, seed=i, cpu=i, single_thread=True, barrier=(folder, k), variant=v1)
                     for i in range(k)
                 ]
                 waits = [stack.enter_context(run) for run in runs]
@@ -860,8 +907,9 @@ def main(argv: list[str] | None = None) -> int:
     if any(f > 1 for f in fractions):
         print("note: a fraction above 100 % means the matmul timings were disturbed (busy machine?)")
     if args.json:
-        internal = ("worker", "result", "seed", "cpu", "barrier", "parties", "json", "dtype")
+        internal = ("worker", "result", "seed", "cpu", "barrier", "parties", "json", "dtype", "overlap")
         settings = {k: v for k, v in vars(args).items() if k not in internal}
+        settings["variants"] = [v.key for v in args.variants]
         payload = {"command": command, "settings": settings, "machine": mach, "versions": vers, **results}
         args.json.write_text(json.dumps(payload, indent=2, default=str) + "\n")
         print(f"wrote {args.json}")

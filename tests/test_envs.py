@@ -22,6 +22,17 @@ def test_actions_map_affinely_to_asymmetric_bounds() -> None:
     np.testing.assert_allclose(np.asarray(base.received), expected, rtol=1e-6)
 
 
+def test_actions_in_unit_bounds_reach_the_env_unchanged() -> None:
+    base = RecordingEnv(low=(-1.0, -1.0), high=(1.0, 1.0))
+    env = make_env(base)
+    env.reset(seed=0)
+    sent = [np.asarray(a, np.float32) for a in ([-1.0, 1.0], [1e-30, -3e-8], [0.1, -0.7])]
+    for a in sent:
+        env.step(a)
+    assert env.action_space == base.action_space
+    np.testing.assert_array_equal(np.asarray(base.received), np.asarray(sent, np.float64))  # same bits
+
+
 @pytest.mark.parametrize(
     ("obs_space", "act_space", "message"),
     [

@@ -49,13 +49,13 @@ class TD3Config:
     )
     update_every: int = _f(
         1,
-        "env steps per round of updates: every update_every steps, that many updates run in one call "
-        "(Spinning Up's update_every); 1 = the paper, one update after each step",
+        "updates in rounds: every N env steps, N updates in one call (Spinning Up's update_every); "
+        "1 = the paper's update after each step",
     )
     overlap_updates: bool = _f(
         False,
-        "with update_every > 1: the env collects the next round while this round's updates run, acting "
-        "with the actor from before them (one round older)",
+        "with update_every > 1: collect the next round's steps while this round's updates run, "
+        "exploring with the actor one round older",
     )
 
     def __post_init__(self) -> None:
@@ -237,6 +237,9 @@ def field_help() -> list[tuple[str, str, str]]:
     rows = []
     for f in dataclasses.fields(TD3Config):
         default = f.default
-        shown = ",".join(map(str, default)) if isinstance(default, tuple) else repr(default)
+        if isinstance(default, tuple):
+            shown = ",".join(map(str, default))
+        else:
+            shown = str(default).lower() if isinstance(default, bool) else repr(default)
         rows.append((f.name, shown, f.metadata["help"]))
     return rows

@@ -113,6 +113,8 @@ def make_env(
     if len(base.observation_space.shape) != 1:
         wrapped = FlattenObservation(wrapped)
     shape = base.action_space.shape
+    if np.all(base.action_space.low == -1.0) and np.all(base.action_space.high == 1.0):
+        return wrapped  # already [-1, 1] (the MuJoCo tasks): the affine map is the identity, ~60 us a step
     return RescaleAction(
         wrapped, min_action=np.full(shape, -1.0, np.float32), max_action=np.full(shape, 1.0, np.float32)
     )
