@@ -30,6 +30,11 @@ Method
    rounds (default 3), each running every library once, in an order rotated by one from the
    previous round. Each ratio is taken within a round (runs a minute apart) and the table shows
    the median over rounds with the range; a library's rate is its median over rounds.
+   td3 also trains with ``update_every=K`` (``--update-every``, default 10): every K env steps, K
+   updates in one call; ``--schedules`` picks ``overlap_updates`` on (``overlap``, the default:
+   the env collects the next round while this one runs), off (``rounds``) or both. Same window,
+   same number of updates per env step; with overlap one round may still run on the device when
+   the window opens and one when it closes, so the count is exact to within K of N updates.
 2. td3 update-only rate: ``jax.jit(TD3(config, obs_dim, act_dim).update, donate_argnums=0)``
    called ``--updates`` times on a fixed random batch already on the device, after warm-up; also
    with the batch as host numpy arrays (as the loop passes it, so one transfer per call), and as
@@ -801,7 +806,12 @@ def main(argv: list[str] | None = None) -> int:
         type=int,
         default=10,
         metavar="K",
-        help="also train each dtype with update_every=K and overlap_updates (default 10; 0 = don't)",
+        help="also train each dtype with update_every=K (default 10; 0 = don't), see --schedules",
+    )
+    p.add_argument(
+        "--schedules",
+        default="overlap",
+        help="with --update-every: overlap (overlap_updates=true), rounds (false) or both, comma-separated",
     )
     p.add_argument("--json", type=Path, help="also write the figures as JSON here")
     for hidden in ("--worker", "--result", "--barrier", "--dtype"):  # internal: a subprocess's job
@@ -820,9 +830,12 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--matmul-dtypes takes float32 and/or bfloat16, got {args.matmul_dtypes!r}")
     if args.update_every < 0 or args.update_every == 1:
         p.error(f"--update-every takes 0 (off) or K >= 2, got {args.update_every}")
+    schedules = [x.strip() for x in args.schedules.split(",") if x.strip()]
+    if not schedules or any(x not in ("rounds", "overlap") for x in schedules):
+        p.error(f"--schedules takes rounds and/or overlap, got {args.schedules!r}")
     args.variants = [Variant(d) for d in args.dtypes]
-    if args.update_every:
-        args.variants += [Variant(d, args.update_every, overlap=True) for d in args.dtypes]
+    for schedule in schedules if args.update_every else []:
+        args.variants += [Variant(d, args.update_every, schedule == "overlap") for d in args.dtypes]
 
     t_begin = time.perf_counter()
     command = "python " + " ".join(shlex.quote(a) for a in [os.path.relpath(__file__), *sys.argv[1:]])

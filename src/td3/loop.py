@@ -5,6 +5,11 @@ Per env step the only host-device traffic is the observation in and the action o
 sampled mini-batch in). Randomness comes from one seeded numpy Generator (actions, exploration
 noise, mini-batch indices, reset seeds) and the JAX key inside the TrainState (smoothing noise).
 
+``update_every`` > 1 (off by default) changes the schedule, as Spinning Up's TD3 does: every
+update_every env steps, that many updates in one call, each on its own mini-batch; exploration
+acts with a host copy of the actor. ``overlap_updates`` also lets the env collect the next round
+while the device runs this one, so exploration uses the actor one round older.
+
 Resume is exact: a checkpoint holds the TrainState, the buffer, the Generator state and, for the
 episode in progress, its reset seed and the actions taken since. Resuming resets the training env
 with that seed and replays those actions, which restores any deterministic env (MuJoCo qpos, qvel,
