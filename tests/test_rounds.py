@@ -8,7 +8,7 @@ from toy_envs import RecordingEnv
 
 import td3
 from td3.loop import _update_round
-from td3.networks import act_on_host, actor_on_host
+from td3.networks import act_on_host
 from td3.update import TD3, Batch
 
 
@@ -46,7 +46,7 @@ def test_the_host_actor_matches_the_device_actor() -> None:
     agent = TD3(tiny(hidden_sizes=(64, 48)), 7, 3)
     params = agent.init(jax.random.PRNGKey(2)).actor
     obs = np.random.default_rng(3).normal(size=(16, 7)).astype(np.float32)
-    host = np.stack([act_on_host(actor_on_host(params), o) for o in obs])
+    host = np.stack([act_on_host(jax.device_get(params), o) for o in obs])
     assert host.dtype == np.float32 and host.shape == (16, 3)
     np.testing.assert_allclose(host, np.asarray(agent.act(params, obs)), atol=2e-6)
 
@@ -68,7 +68,7 @@ def test_which_actor_explores_in_each_round(tmp_path, overlap: bool) -> None:
     result = td3.train(factory, config, steps=135, seed=4, out=tmp_path / "run", progress=False)
     assert int(result.state.step) == 30  # three rounds of 10; steps 131-135 wait for the next round
     env = envs[0]
-    initial = actor_on_host(result.agent.init(jax.random.PRNGKey(4)).actor)  # the run's steps 2-3
+    initial = jax.device_get(result.agent.init(jax.random.PRNGKey(4)).actor)  # the run's steps 2-3
     low, high = np.array([-1.0, 0.0]), np.array([3.0, 0.5])
     unit = (np.asarray(env.received) - low) / (high - low) * 2 - 1
     by_initial = np.asarray([act_on_host(initial, s) for s in env.seen])
@@ -93,3 +93,24 @@ def test_resumed_rounds_equal_a_straight_run(tmp_path) -> None:
     assert resumed.steps == 1300 and int(resumed.state.step) == int(straight.state.step) == 1000
     assert _same_bits(straight.state, resumed.state)
     assert _eval_rows(tmp_path / "a") == _eval_rows(tmp_path / "b")
+
+
+def test_a_checkpoint_without_the_exploring_actor_is_refused(tmp_path) -> None:
+    import json
+
+    from test_resume import _ckpt, _snapshot
+
+    from td3.errors import CheckpointError
+
+    run = tmp_path / "run"
+    config = tiny(update_every=5, overlap_updates=True, checkpoint_every=100)
+    td3.train("Pendulum-v1", config, steps=150, seed=0, out=run, progress=False)
+    meta_path = _ckpt(run) / "meta.json"
+    meta = json.loads(meta_path.read_text())
+    assert "acting" in meta["groups"]
+    meta["groups"].remove("acting")
+    meta_path.write_text(json.dumps(meta))
+    before = _snapshot(run)
+    with pytest.raises(CheckpointError, match=r"is inconsistent \('acting'\)"):
+        td3.resume(run, steps=300, progress=False)
+    assert _snapshot(run) == before

@@ -38,7 +38,7 @@ from td3.envs import EnvLike, env_name, make_env, space_info
 from td3.errors import CheckpointError, ConfigError, EnvError, NonFiniteError
 from td3.evaluate import evaluate
 from td3.logs import Progress, RunLogger
-from td3.networks import act_on_host, actor_on_host
+from td3.networks import act_on_host
 from td3.policy import Policy, train_state_from
 from td3.replay import ReplayBuffer
 from td3.update import TD3, Batch, TrainState
@@ -94,8 +94,8 @@ class Carry:
     t: int = 0  # env steps done
     elapsed: float = 0.0  # wall seconds spent, over all sessions of the run
     episodes_done: int = 0
-    # update_every > 1: the actor that explores, as host arrays (act_on_host); None otherwise.
-    acting: list[tuple[np.ndarray, np.ndarray]] | None = None
+    # update_every > 1: the actor's parameters that explore, on the host (act_on_host); None otherwise.
+    acting: Any = None
 
 
 @dataclass
@@ -251,7 +251,7 @@ class _Run:
         obs, _ = self.env.reset(seed=reset_seed)
         obs = np.asarray(obs, np.float32)
         _check_finite(obs, 0.0, 0)
-        acting = actor_on_host(state.actor) if self.config.update_every > 1 else None
+        acting = jax.device_get(state.actor) if self.config.update_every > 1 else None
         return Carry(state, buffer, rng, Episode(reset_seed, obs), acting=acting)
 
     def _save(self, carry: Carry) -> None:
@@ -263,7 +263,7 @@ class _Run:
             "episode": {"actions": actions, "obs": episode.obs},
         }
         if carry.acting is not None:
-            groups["acting"] = _acting_arrays(carry.acting)
+            groups["acting"] = checkpoint.tree_to_arrays(carry.acting)
         meta = {
             "rng": carry.rng.bit_generator.state,
             "episode": {"reset_seed": episode.reset_seed, "return": episode.ret},
@@ -290,7 +290,8 @@ class _Run:
                 int(meta["episodes_done"]),
             )
             if self.config.update_every > 1:
-                carry.acting = _acting_from(groups["acting"], actor_on_host(state.actor))
+                like = jax.device_get(state.actor)
+                carry.acting = checkpoint.arrays_to_tree(like, groups["acting"], "checkpoint exploring actor")
         except (KeyError, ValueError, TypeError) as err:
             raise CheckpointError(f"checkpoint in {self.run_dir} is inconsistent ({err})") from None
         if buffer.obs.shape[1] != self.agent.obs_dim or buffer.capacity != self.config.buffer_size:
@@ -418,9 +419,9 @@ class _Run:
                     metrics.append(m)
                     if c.overlap_updates:
                         # Explore with the previous round's actor while this round runs on the device.
-                        carry.acting, newest_actor = actor_on_host(newest_actor), new_actor
+                        carry.acting, newest_actor = jax.device_get(newest_actor), new_actor
                     else:
-                        carry.acting = actor_on_host(new_actor)  # waits for the round
+                        carry.acting = jax.device_get(new_actor)  # waits for the round
             elif learning:
                 batch = buffer.sample(rng, c.batch_size)  # step 4
                 early = None
@@ -463,24 +464,6 @@ def _eval_env(env_like: EnvLike) -> Any:
                 "pass a factory instead, e.g. train(lambda: MyEnv(), ...)"
             ) from None
     return make_env(env_like)
-
-
-def _acting_arrays(layers: list[tuple[np.ndarray, np.ndarray]]) -> dict[str, np.ndarray]:
-    out = {}
-    for i, (kernel, bias) in enumerate(layers):
-        out[f"kernel_{i}"], out[f"bias_{i}"] = kernel, bias
-    return out
-
-
-def _acting_from(
-    arrays: dict[str, np.ndarray], like: list[tuple[np.ndarray, np.ndarray]]
-) -> list[tuple[np.ndarray, np.ndarray]]:
-    """The exploring actor from a checkpoint, checked against the shapes of the run's actor."""
-    layers = [(arrays[f"kernel_{i}"], arrays[f"bias_{i}"]) for i in range(len(like))]
-    for (kernel, bias), (want_k, want_b) in zip(layers, like, strict=True):
-        if kernel.shape != want_k.shape or bias.shape != want_b.shape or kernel.dtype != np.float32:
-            raise ValueError("the exploring actor's arrays do not match the actor")
-    return layers
 
 
 def _mean_metrics(metrics: list[dict[str, jax.Array]]) -> dict[str, float]:

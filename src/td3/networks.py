@@ -105,24 +105,16 @@ class Actor(nn.Module):
         return jnp.tanh(MLP(self.hidden_sizes, self.act_dim, self.matmul_dtype)(obs))
 
 
-def actor_on_host(params: dict) -> list[tuple[np.ndarray, np.ndarray]]:
-    """The Actor's layers as host numpy (kernel, bias) pairs, in order, for ``act_on_host``."""
-    layers = jax.device_get(params)["params"]["MLP_0"]
-    return [
-        (np.asarray(layers[f"Linear_{i}"]["kernel"]), np.asarray(layers[f"Linear_{i}"]["bias"]))
-        for i in range(len(layers))
-    ]
-
-
-def act_on_host(layers: list[tuple[np.ndarray, np.ndarray]], obs: np.ndarray) -> np.ndarray:
-    """pi_phi(s) in numpy float32: the Actor's forward pass without a device call.
+def act_on_host(actor: dict, obs: np.ndarray) -> np.ndarray:
+    """pi_phi(s) in numpy float32 from the Actor's parameters on the host (``jax.device_get``).
 
     Used for exploration when update_every > 1, so that acting never waits behind a round of updates
     queued on the device. Matches ``Actor.apply`` to float32 rounding (bfloat16 runs act in float32 here).
     """
+    layers = actor["params"]["MLP_0"]
     x = obs
-    for i, (kernel, bias) in enumerate(layers):
-        x = x @ kernel + bias
+    for i in range(len(layers)):
+        x = x @ layers[f"Linear_{i}"]["kernel"] + layers[f"Linear_{i}"]["bias"]
         if i < len(layers) - 1:
             x = np.maximum(x, 0.0)
     return np.tanh(x)
