@@ -155,6 +155,41 @@ def test_setting_label_names_the_fields_changed_from_the_preset() -> None:
     changed = record("Ant-v5", "fujimoto", matmul_dtype="bfloat16", checkpoint_every=9, hidden_sizes=[64, 64])
     assert setting_label(changed) == "fujimoto, hidden_sizes=64,64, matmul_dtype=bfloat16"
     assert setting_label({"preset": "mine", "config": {"tau": 0.1}}) == "mine"  # not a built-in preset
+    rounds = record("Ant-v5", "fujimoto", update_every=10, overlap_updates=True)
+    assert setting_label(rounds) == "fujimoto, overlap_updates=true, update_every=10"  # as --set takes it
+
+
+def _with_config(run: Path, **changes) -> Path:
+    from td3.config import preset
+
+    record = json.loads((run / "config.json").read_text())
+    record["config"] = preset("fujimoto", record["env_id"]).to_dict() | changes
+    (run / "config.json").write_text(json.dumps(record))
+    return run
+
+
+def test_long_labels_go_below_the_axes_inside_the_figure(tmp_path: Path, monkeypatch) -> None:
+    from matplotlib.figure import Figure
+
+    figures: list[Figure] = []
+    real_savefig = Figure.savefig
+
+    def savefig(fig: Figure, *args, **kwargs) -> None:
+        figures.append(fig)
+        real_savefig(fig, *args, **kwargs)
+
+    monkeypatch.setattr(Figure, "savefig", savefig)
+    short = [fake_run(tmp_path, "a", 0), fake_run(tmp_path, "b", 0, preset="paper")]
+    plot_runs(short, tmp_path / "short.png")
+    assert figures[-1].axes[0].get_legend() is not None and not figures[-1].legends
+    changes = dict(matmul_dtype="bfloat16", update_every=10, overlap_updates=True)
+    long = _with_config(fake_run(tmp_path, "c", 0), **changes)
+    plot_runs([*short, long], tmp_path / "long.png")
+    fig = figures[-1]
+    assert fig.axes[0].get_legend() is None and len(fig.legends) == 1
+    box, frame = fig.legends[0].get_window_extent(), fig.bbox  # drawn: savefig ran
+    assert frame.x0 <= box.x0 and box.x1 <= frame.x1 and frame.y0 <= box.y0  # nothing cut off
+    assert box.y1 <= fig.axes[0].get_window_extent().y0  # below the axes, not over the curves
 
 
 def test_max_step_cuts_every_run(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -57,6 +57,9 @@ class Run:
     setting: str  # the preset and the fields changed from it; the line's label
 
 
+LEGEND_INSIDE_CHARS = 60  # longer labels go below the axes, where the figure grows to hold them
+
+
 def setting_label(record: dict) -> str:
     """The preset's name, then each config field whose value differs from that preset's."""
     name, config = str(record.get("preset", "")), record.get("config")
@@ -67,11 +70,18 @@ def setting_label(record: dict) -> str:
     except TD3Error:  # not a built-in preset: nothing to compare with
         return name
     changed = [
-        f"{key}={','.join(map(str, value)) if isinstance(value, list) else value}"
+        f"{key}={_shown(value)}"
         for key, value in sorted(config.items())
         if key in base and key not in _BOOKKEEPING and base[key] != value
     ]
     return ", ".join([name, *changed])
+
+
+def _shown(value: object) -> str:
+    """A config value as ``--set`` takes it: 64,64 for lists, true/false for booleans."""
+    if isinstance(value, list):
+        return ",".join(map(str, value))
+    return str(value).lower() if isinstance(value, bool) else str(value)
 
 
 def read_run(path: str | Path) -> Run:
@@ -243,7 +253,12 @@ def plot_runs(
     ax.tick_params(labelsize=10)
     ax.set_xlim(left=0)
     ax.grid(True, alpha=0.35)
-    ax.legend(loc="best", fontsize=9, framealpha=0.9)
+    labels = ax.get_legend_handles_labels()[1]
+    if max(map(len, labels)) <= LEGEND_INSIDE_CHARS:
+        ax.legend(loc="best", fontsize=9, framealpha=0.9)
+    else:  # long settings would run off the axes: one row each below them, the figure taller to hold them
+        fig.set_size_inches(8, 5 + 0.2 * len(labels))
+        fig.legend(loc="outside lower center", fontsize=9, frameon=False)
     ax.set_title(title if title is not None else " / ".join(sorted(envs)), fontsize=13)
 
     out = Path(out_path)
