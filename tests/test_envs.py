@@ -3,6 +3,7 @@
 import gymnasium as gym
 import numpy as np
 import pytest
+from gymnasium.wrappers import RescaleAction
 from toy_envs import RecordingEnv, SpaceEnv
 
 from td3.envs import make_env
@@ -31,6 +32,7 @@ def test_actions_in_unit_bounds_reach_the_env_unchanged() -> None:
         env.step(a)
     assert env.action_space == base.action_space
     np.testing.assert_array_equal(np.asarray(base.received), np.asarray(sent, np.float64))  # same bits
+    assert not isinstance(env, RescaleAction)  # the identity map is skipped: ~60 us a step on MuJoCo
 
 
 @pytest.mark.parametrize(
