@@ -135,3 +135,27 @@ def test_bad_step_counts(tmp_path, steps) -> None:
     with pytest.raises(ConfigError, match="steps must be a positive integer"):
         td3.train("Pendulum-v1", tiny(), steps=steps, out=tmp_path / "run", progress=False)
     assert not (tmp_path / "run").exists()  # nothing half-written
+
+
+def test_hooks_see_every_evaluation_and_checkpoint(tmp_path) -> None:
+    """A driver (the sweep) is told of each evaluation and of each checkpoint once it is on disk."""
+    seen: list[tuple] = []
+
+    def on_checkpoint(step: int, folder) -> None:
+        assert (folder / "meta.json").is_file()  # complete before the hook runs
+        seen.append(("checkpoint", step, folder.name))
+
+    hooks = td3.Hooks(
+        on_evaluation=lambda step, returns: seen.append(("eval", step, returns.shape)),
+        on_checkpoint=on_checkpoint,
+    )
+    config = tiny(eval_every=400, checkpoint_every=600, eval_episodes=2)
+    td3.train("Pendulum-v1", config, steps=1200, out=tmp_path / "run", progress=False, hooks=hooks)
+    assert seen == [
+        ("eval", 0, (2,)),
+        ("eval", 400, (2,)),
+        ("checkpoint", 600, "step_000000600"),
+        ("eval", 800, (2,)),
+        ("eval", 1200, (2,)),
+        ("checkpoint", 1200, "step_000001200"),
+    ]

@@ -10,7 +10,7 @@ from td3.errors import (
     RunDirError,
     TD3Error,
 )
-from td3.loop import TrainResult, resume, train
+from td3.loop import Hooks, TrainResult, resume, train
 from td3.policy import Policy, load
 
 __version__ = "0.1.0"
@@ -20,6 +20,7 @@ __all__ = [
     "CheckpointError",
     "ConfigError",
     "EnvError",
+    "Hooks",
     "NonFiniteError",
     "Policy",
     "RenderError",

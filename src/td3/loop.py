@@ -116,6 +116,18 @@ class TrainResult:
         return Policy(self.agent, self.state.actor, self.action_low, self.action_high)
 
 
+@dataclass(frozen=True)
+class Hooks:
+    """Calls the loop makes to whoever drives it (a sweep trial reporting to its engine); both optional.
+
+    ``on_evaluation(step, returns)`` runs after each evaluation is logged; ``on_checkpoint(step, folder)``
+    after each checkpoint is complete on disk (at a step with both, the evaluation comes first).
+    """
+
+    on_evaluation: Callable[[int, np.ndarray], None] | None = None
+    on_checkpoint: Callable[[int, Path], None] | None = None
+
+
 class _StopFlag:
     """SIGINT/SIGTERM set a flag; the loop checkpoints at the next step boundary and stops."""
 
@@ -160,6 +172,7 @@ def train(
     preset_name: str = "fujimoto",
     out: str | Path | None = None,
     progress: bool = True,
+    hooks: Hooks | None = None,
 ) -> TrainResult:
     """Train TD3 on ``env`` (a Gymnasium id, an Env instance or a factory) and write a run directory.
 
@@ -184,7 +197,7 @@ def train(
         "spaces": space_info(train_env),
     }
     rundir.create(run_dir, record)
-    return _Run(run_dir, record, config, train_env, env).run(steps, restored=None, show=progress)
+    return _Run(run_dir, record, config, train_env, env, hooks).run(steps, restored=None, show=progress)
 
 
 def resume(
@@ -193,6 +206,7 @@ def resume(
     steps: int | None = None,
     env: EnvLike | None = None,
     progress: bool = True,
+    hooks: Hooks | None = None,
 ) -> TrainResult:
     """Continue a run from its latest checkpoint to its configured step count (or ``steps``).
 
@@ -219,16 +233,23 @@ def resume(
     if target < meta["step"]:
         raise ConfigError(f"--steps {target} is below the checkpoint's step {meta['step']}")
     record["steps"] = target  # written to config.json only once the checkpoint has loaded
-    return _Run(run_dir, record, config, train_env, env_like).run(target, (groups, meta), progress)
+    return _Run(run_dir, record, config, train_env, env_like, hooks).run(target, (groups, meta), progress)
 
 
 class _Run:
     """One training run in one directory."""
 
     def __init__(
-        self, run_dir: Path, record: dict[str, Any], config: TD3Config, train_env: Any, env_like: EnvLike
+        self,
+        run_dir: Path,
+        record: dict[str, Any],
+        config: TD3Config,
+        train_env: Any,
+        env_like: EnvLike,
+        hooks: Hooks | None = None,
     ) -> None:
         self.run_dir, self.record, self.config = run_dir, record, config
+        self.hooks = hooks or Hooks()
         self.env = train_env
         spaces = record["spaces"]
         self.agent = TD3(config, spaces["obs_dim"], spaces["act_dim"])
@@ -270,7 +291,9 @@ class _Run:
             "elapsed_s": carry.elapsed,
             "episodes_done": carry.episodes_done,
         }
-        checkpoint.save(self.run_dir / "checkpoints", carry.t, groups, meta)
+        folder = checkpoint.save(self.run_dir / "checkpoints", carry.t, groups, meta)
+        if self.hooks.on_checkpoint is not None:
+            self.hooks.on_checkpoint(carry.t, folder)
 
     def _restore(self, groups: dict[str, dict[str, np.ndarray]], meta: dict[str, Any]) -> Carry:
         state = train_state_from(self.agent, groups, self.run_dir)
@@ -370,6 +393,8 @@ class _Run:
             returns, _ = evaluate(policy, self.eval_envs, c.eval_episodes, self.seed + EVAL_SEED_OFFSET)
             logger.evaluation(step, returns, time.perf_counter() - t_start)
             bar.evaluated(step, float(returns.mean()), float(returns.std()))
+            if self.hooks.on_evaluation is not None:
+                self.hooks.on_evaluation(step, returns)
             return returns
 
         if carry.t == 0:
