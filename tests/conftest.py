@@ -1,4 +1,55 @@
+"""Tests that need what pip cannot install (a system GL library) or an optional extra.
+
+Mark them ``@pytest.mark.needs_render`` or ``@pytest.mark.needs_module("name", "pip install ...")``.
+Where the piece is missing they are skipped with a reason that says what to install (``pytest -rs``
+lists them). With ``TD3_REQUIRE_ALL=1`` (set by ``.ci/run``, which installs everything) a missing
+piece fails the test instead, so a broken install step cannot turn into a quiet green run. Only the
+presence of the piece is checked: where it is present the test runs and can fail.
+"""
+
+from __future__ import annotations
+
+import importlib.util
 import os
 import sys
 
+import pytest
+
 sys.path.insert(0, os.path.dirname(__file__))
+
+REQUIRE_ALL = "TD3_REQUIRE_ALL"
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line("markers", "needs_render: needs a headless MuJoCo renderer (libOSMesa or EGL)")
+    config.addinivalue_line(
+        "markers", "needs_module(name, install): needs an optional module; install says how to get it"
+    )
+
+
+def missing(item: pytest.Item) -> str | None:
+    """What ``item`` needs that this machine lacks, as a reason naming the install; None if nothing."""
+    if item.get_closest_marker("needs_render") is not None:
+        from td3.video import renderer_problem
+
+        problem = renderer_problem()
+        if problem is not None:
+            return problem
+    for mark in item.iter_markers("needs_module"):
+        name, install = mark.args
+        if importlib.util.find_spec(name) is None:
+            return f"needs {name}: {install}"
+    return None
+
+
+def require(reason: str | None) -> None:
+    """Skip with ``reason``, or fail under TD3_REQUIRE_ALL=1; nothing when ``reason`` is None."""
+    if reason is None:
+        return
+    if os.environ.get(REQUIRE_ALL, "") not in ("", "0"):
+        pytest.fail(f"{REQUIRE_ALL}=1 but {reason}", pytrace=False)
+    pytest.skip(reason)
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    require(missing(item))

@@ -1,7 +1,5 @@
 """The optional PyBullet extra: AntBulletEnv-v0 by its bare id, one short training run and an evaluation."""
 
-import importlib.util
-
 import numpy as np
 import pytest
 
@@ -9,10 +7,8 @@ import td3
 from td3.envs import make_env
 from td3.errors import EnvError
 
-HAVE_PYBULLET = importlib.util.find_spec("pybullet_envs_gymnasium") is not None
 
-
-@pytest.mark.skipif(not HAVE_PYBULLET, reason='needs the extra: pip install -e ".[pybullet]"')
+@pytest.mark.needs_module("pybullet_envs_gymnasium", 'the extra: pip install -e ".[pybullet]"')
 def test_ant_bullet_trains_and_evaluates(tmp_path) -> None:
     config = td3.TD3Config(
         hidden_sizes=(32, 32), start_steps=200, batch_size=64, eval_every=10_000, eval_episodes=1

@@ -66,6 +66,7 @@ def decode_png(path: Path) -> np.ndarray:
     return np.asarray(imageio.imread(path))
 
 
+@pytest.mark.needs_render
 def test_video_frames(run_dir: Path, tmp_path: Path) -> None:
     out = tmp_path / "clips" / "cheetah.mp4"
     info = write_video(run_dir, out, episodes=EPISODES, width=W, height=H, seed=7, max_steps=MAX_STEPS)
@@ -94,6 +95,7 @@ def test_video_frames(run_dir: Path, tmp_path: Path) -> None:
     assert strip.shape == (H, 4 * W, 3)  # four frames side by side
 
 
+@pytest.mark.needs_render
 def test_record_video_default_path_and_summary(run_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
     path = record_video(run_dir, width=W, height=H, max_steps=5)
     assert path == run_dir / "video.mp4" and path.is_file()
@@ -157,6 +159,7 @@ def test_missing_run_dir(tmp_path: Path) -> None:
         record_video(tmp_path / "nope")
 
 
+@pytest.mark.needs_render
 def test_video_command_with_strip(run_dir: Path, tmp_path: Path) -> None:
     from typer.testing import CliRunner
 

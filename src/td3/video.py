@@ -59,6 +59,44 @@ def configure_headless() -> None:
         os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 
 
+# Shared-library names each headless backend loads (PyOpenGL tries the bare .so name, then versions).
+_BACKEND_LIBRARIES = {"osmesa": "OSMesa", "egl": "EGL"}
+
+
+def _loadable(short: str) -> bool:
+    """Whether the dynamic loader can open lib<short> (``ctypes``, as PyOpenGL does; nothing is kept)."""
+    import ctypes
+    import ctypes.util
+
+    names = [f"lib{short}.so", *(f"lib{short}.so.{v}" for v in (8, 6, 1, 0)), ctypes.util.find_library(short)]
+    for name in filter(None, names):
+        try:
+            ctypes.CDLL(name)
+        except OSError:
+            continue
+        return True
+    return False
+
+
+def renderer_problem() -> str | None:
+    """Why this machine cannot render MuJoCo frames headless, with what to install; None when it can.
+
+    Checks only that the backend's system library (or display) is there, not that rendering works, so
+    a broken renderer still fails loudly where it is used. Reads ``MUJOCO_GL`` as ``configure_headless``
+    leaves it (OSMesa when unset).
+    """
+    backend = os.environ.get("MUJOCO_GL") or "osmesa"
+    if backend not in BACKENDS:
+        return f"MUJOCO_GL={backend} is not a MuJoCo rendering backend (use {', '.join(BACKENDS)})"
+    if backend == "glfw":
+        return None if os.environ.get("DISPLAY") else "MUJOCO_GL=glfw needs a display (DISPLAY is unset)"
+    if not _loadable(_BACKEND_LIBRARIES[backend]):
+        if backend == "osmesa":
+            return f"headless rendering needs the OSMesa library, which is not installed: {INSTALL_OSMESA}"
+        return f"MUJOCO_GL=egl needs libEGL (a GPU driver), which is not installed; for CPU: {INSTALL_OSMESA}"
+    return None
+
+
 def _one_line(err: BaseException) -> str:
     text = " ".join(str(err).split()) or type(err).__name__
     return text if len(text) <= 300 else text[:297] + "..."
