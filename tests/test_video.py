@@ -112,22 +112,75 @@ def test_bad_backend_is_one_line(run_dir: Path, tmp_path: Path, monkeypatch: pyt
     assert not list(tmp_path.iterdir()), "nothing may be left behind"
 
 
-def test_render_failure_says_what_to_install(
-    run_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """What a machine without libOSMesa raises inside MuJoCo's renderer becomes one actionable line."""
+def _break_renderer(monkeypatch: pytest.MonkeyPatch, library_present: bool) -> None:
+    """MuJoCo's renderer raises what it raises without libOSMesa; the library looks present or not."""
     from gymnasium.envs.mujoco import mujoco_rendering
+
+    import td3.video
 
     def no_osmesa(self: object, *args: object, **kwargs: object) -> None:
         raise ImportError("Unable to load OpenGL library\nlibOSMesa.so: cannot open shared object file")
 
     monkeypatch.setenv("MUJOCO_GL", "osmesa")
     monkeypatch.setattr(mujoco_rendering.MujocoRenderer, "render", no_osmesa)
+    monkeypatch.setattr(td3.video, "_loadable", lambda short: library_present)
+
+
+@pytest.mark.needs_render
+def test_render_failure_says_what_to_install(
+    run_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A renderer that is installed but fails: its error, in one line, with what to install."""
+    _break_renderer(monkeypatch, library_present=True)
     out = tmp_path / "new_dir" / "fail.mp4"
     with pytest.raises(RenderError, match=r"needs OSMesa: apt-get install libosmesa6 libgl1") as err:
         record_video(run_dir, out, width=W, height=H, max_steps=2, quiet=True)
     assert "\n" not in str(err.value) and "libOSMesa.so" in str(err.value)
     assert not list(tmp_path.iterdir()), "nothing may be left behind"
+
+
+def test_missing_renderer_is_named_with_its_install(
+    run_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Without libOSMesa the error says it is missing and how to install it, not what broke inside."""
+    _break_renderer(monkeypatch, library_present=False)
+    with pytest.raises(RenderError) as err:
+        record_video(run_dir, tmp_path / "fail.mp4", width=W, height=H, max_steps=2, quiet=True)
+    assert str(err.value) == (
+        f"cannot render {ENV}: headless rendering needs the OSMesa library, which is not installed: "
+        "apt-get install libosmesa6 libgl1 (Debian/Ubuntu)"
+    )
+    assert not list(tmp_path.iterdir()), "nothing may be left behind"
+
+
+def test_train_without_renderer_finishes_with_one_note(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """td3 train on a machine that cannot render: exit 0, checkpoint, eval.csv and curve.png; one note."""
+    from typer.testing import CliRunner
+
+    from td3.cli import app
+
+    _break_renderer(monkeypatch, library_present=False)
+    out = tmp_path / "run"
+    sets = ["--set", "hidden_sizes=16,16", "--set", "start_steps=100", "--set", "batch_size=32"]
+    sets += ["--set", "eval_every=150", "--set", "eval_episodes=1"]
+    result = CliRunner().invoke(app, ["train", ENV, "--steps", "300", "--out", str(out), *sets])
+    assert result.exit_code == 0, result.output
+    assert (out / "curve.png").is_file() and (out / "checkpoints" / "latest").is_file()
+    assert [r.split(",")[0] for r in (out / "eval.csv").read_text().splitlines()] == [
+        "step",
+        "0",
+        "150",
+        "300",
+    ]
+    assert json.loads((out / "status.json").read_text())["status"] == "complete"
+    assert not (out / "video.mp4").exists() and not list(out.glob(".*tmp*"))
+    notes = [line for line in result.stderr.splitlines() if line.startswith("td3: note:")]
+    assert notes == [
+        f"td3: note: no video made: cannot render {ENV}: headless rendering needs the OSMesa library, "
+        f"which is not installed: apt-get install libosmesa6 libgl1 (Debian/Ubuntu); then: td3 video {out}"
+    ]
 
 
 def test_custom_env_and_bad_sizes(run_dir: Path, tmp_path: Path) -> None:

@@ -115,6 +115,7 @@ def train(
 
 def _finish(run_dir: Path, video: bool, quiet: bool) -> None:
     """The learning curve and a video of the finished run; a rendering problem is reported, not fatal."""
+    from td3.errors import RenderError
     from td3.plot import plot_runs
     from td3.video import record_video
 
@@ -125,7 +126,10 @@ def _finish(run_dir: Path, video: bool, quiet: bool) -> None:
         if video:
             if not quiet:
                 typer.echo("rendering one episode to video.mp4 (td3 video DIR for more; --no-video skips)")
-            record_video(run_dir, run_dir / "video.mp4", width=480, height=360, quiet=quiet)
+            try:
+                record_video(run_dir, run_dir / "video.mp4", width=480, height=360, quiet=quiet)
+            except RenderError as err:
+                typer.echo(f"td3: note: no video made: {err}; then: td3 video {run_dir}", err=True)
     except TD3Error as err:
         typer.echo(f"td3: note: {err}", err=True)
 

@@ -57,6 +57,10 @@ def configure_headless() -> None:
     if not os.environ.get("MUJOCO_GL"):
         os.environ["MUJOCO_GL"] = "osmesa"
         os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        # pygame (classic-control envs) draws rgb_array frames offscreen either way; without a display
+        # SDL's default video driver only prints "XDG_RUNTIME_DIR is invalid" to stderr.
+        os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
 
 # Shared-library names each headless backend loads (PyOpenGL tries the bare .so name, then versions).
@@ -113,6 +117,9 @@ def _render_error(env_id: str, err: BaseException) -> RenderError:
     backend = os.environ.get("MUJOCO_GL", "")
     if type(err).__name__ == "DependencyNotInstalled":  # e.g. pygame for classic-control envs
         return RenderError(f"cannot render {env_id}: {_one_line(err)}")
+    problem = renderer_problem()
+    if problem is not None:  # the backend's library or display is missing: say so, not what it broke
+        return RenderError(f"cannot render {env_id}: {problem}")
     if backend == "osmesa":
         fix = f"headless CPU rendering needs OSMesa: {INSTALL_OSMESA}"
         platform = _pyopengl_platform() or os.environ.get("PYOPENGL_PLATFORM", "osmesa")
