@@ -14,6 +14,7 @@ This module knows nothing of training: it stores what it is given.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -24,7 +25,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from td3.errors import CheckpointError
+from td3.errors import CheckpointError, write_error
 
 FORMAT = "td3-checkpoint/1"
 _POINTER = "latest"
@@ -46,33 +47,68 @@ def _write_json(path: Path, data: Any) -> None:
 
 
 def save(root: Path, step: int, groups: dict[str, dict[str, np.ndarray]], meta: dict[str, Any]) -> Path:
-    """Write one checkpoint under ``root`` atomically and drop the previous one; returns its folder."""
-    root.mkdir(parents=True, exist_ok=True)
+    """Write one checkpoint under ``root`` atomically and drop the previous one; returns its folder.
+
+    A failure to write (no space, a read-only directory) removes what this call wrote, leaves the
+    previous checkpoint and ``latest`` as they were, and raises WriteError naming the file.
+    """
     name = f"step_{step:09d}"
-    tmp = root / f"tmp_{step:09d}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
-    for group, arrays in groups.items():
-        with open(tmp / f"{group}.npz", "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-    _write_json(tmp / "meta.json", {"format": FORMAT, "step": step, "groups": sorted(groups), **meta})
-    _fsync_dir(tmp)
-    final = root / name
-    if final.exists():
-        shutil.rmtree(final)
-    os.replace(tmp, final)
-    _fsync_dir(root)
-    pointer_tmp = root / f"{_POINTER}.tmp"
-    _write_json(pointer_tmp, {"dir": name})
-    os.replace(pointer_tmp, root / _POINTER)
-    _fsync_dir(root)
-    for old in root.iterdir():
-        if old.is_dir() and old.name != name:
-            shutil.rmtree(old, ignore_errors=True)
+    tmp, final, pointer_tmp = root / f"tmp_{step:09d}", root / name, root / f"{_POINTER}.tmp"
+    if final.is_dir() and _pointed(root) == name:
+        # `latest` already holds this step (a run stopped right after resuming from it): it is the same
+        # state, and replacing it would leave a moment with no checkpoint at all.
+        return final
+    current = root  # the file being written, for the error message
+    published = False
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        current = tmp
+        tmp.mkdir()
+        for group, arrays in groups.items():
+            current = tmp / f"{group}.npz"
+            with open(current, "wb") as f:
+                np.savez(f, **arrays)
+                f.flush()
+                os.fsync(f.fileno())
+        current = tmp / "meta.json"
+        _write_json(current, {"format": FORMAT, "step": step, "groups": sorted(groups), **meta})
+        _fsync_dir(tmp)
+        current = final
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+        _fsync_dir(root)
+        current = root / _POINTER
+        _write_json(pointer_tmp, {"dir": name})
+        os.replace(pointer_tmp, root / _POINTER)
+        published = True
+        _fsync_dir(root)
+    except OSError as err:
+        # Free what this call wrote (the space is what the user needs back); `latest` still names the
+        # previous checkpoint unless it was already replaced, in which case the new one is kept.
+        shutil.rmtree(tmp, ignore_errors=True)
+        with contextlib.suppress(OSError):
+            pointer_tmp.unlink(missing_ok=True)
+        if not published and _pointed(root) != name:
+            shutil.rmtree(final, ignore_errors=True)
+        if not published:
+            raise write_error(err, current) from None
+    with contextlib.suppress(OSError):
+        for old in root.iterdir():
+            if old.is_dir() and old.name != name:
+                shutil.rmtree(old, ignore_errors=True)
     return final
+
+
+def _pointed(root: Path) -> str | None:
+    """The folder name ``latest`` holds, or None when it is missing or unreadable."""
+    try:
+        name = json.loads((root / _POINTER).read_text())["dir"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return name if isinstance(name, str) else None
 
 
 def latest(root: Path) -> Path | None:

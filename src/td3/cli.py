@@ -115,7 +115,7 @@ def train(
 
 def _finish(run_dir: Path, video: bool, quiet: bool) -> None:
     """The learning curve and a video of the finished run; a rendering problem is reported, not fatal."""
-    from td3.errors import RenderError
+    from td3.errors import RenderError, WriteError
     from td3.plot import plot_runs
     from td3.video import record_video
 
@@ -130,6 +130,14 @@ def _finish(run_dir: Path, video: bool, quiet: bool) -> None:
                 record_video(run_dir, run_dir / "video.mp4", width=480, height=360, quiet=quiet)
             except RenderError as err:
                 typer.echo(f"td3: note: no video made: {err}; then: td3 video {run_dir}", err=True)
+    except WriteError as err:
+        typer.echo(
+            f"td3: error: {err}; training finished and its final checkpoint is intact; once fixed: "
+            f"td3 plot {run_dir} --out {run_dir / 'curve.png'}"
+            + (f" and td3 video {run_dir}" if video else ""),
+            err=True,
+        )
+        raise typer.Exit(1) from None
     except TD3Error as err:
         typer.echo(f"td3: note: {err}", err=True)
 

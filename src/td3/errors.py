@@ -28,3 +28,19 @@ class CheckpointError(TD3Error, ValueError):
 
 class RenderError(TD3Error, RuntimeError):
     """An environment that cannot render frames (no offscreen OpenGL, missing renderer package)."""
+
+
+class WriteError(TD3Error, OSError):
+    """A file td3 could not write: no space left, a read-only or vanished directory, a quota."""
+
+
+class MemoryLimitError(TD3Error, MemoryError):
+    """A setting that needs more memory than the machine has."""
+
+
+def write_error(err: OSError, path: object) -> WriteError:
+    """``err`` from writing ``path`` as one line: what could not be written, where, and why."""
+    if isinstance(err, WriteError):
+        return err
+    reason = err.strerror or str(err) or type(err).__name__
+    return WriteError(f"could not write {path}: {reason}")

@@ -6,35 +6,55 @@ On resume, rows past the checkpoint's step are dropped (they belong to steps tha
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import errno
+import io
 import os
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
+from td3.errors import write_error
+
 EVAL_COLUMNS = ("step", "return_mean", "return_std", "return_min", "return_max", "episodes", "wall_s")
 EPISODE_COLUMNS = ("step", "return", "length")
 
 
 class CsvLog:
-    """An append-only CSV file with a fixed header."""
+    """An append-only CSV file with a fixed header; a row is written whole or not at all.
+
+    Each row goes to the file in one ``write``; if that fails or is short (no space left), the file is
+    cut back to its length before the row, so a full disk never leaves a torn row behind.
+    """
 
     def __init__(self, path: Path, columns: tuple[str, ...]) -> None:
         self.path, self.columns = path, columns
-        new = not path.exists() or path.stat().st_size == 0
-        self._file = open(path, "a", newline="")  # noqa: SIM115 - closed in close()
-        self._writer = csv.writer(self._file)
+        try:
+            self._fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+            new = os.fstat(self._fd).st_size == 0
+        except OSError as err:
+            raise write_error(err, path) from None
         if new:
-            self._writer.writerow(columns)
-            self._file.flush()
+            self.write(*columns)
 
     def write(self, *values: Any) -> None:
-        self._writer.writerow(values)
-        self._file.flush()
+        line = io.StringIO()
+        csv.writer(line).writerow(values)
+        data = line.getvalue().encode()
+        try:
+            size = os.fstat(self._fd).st_size
+            written = os.write(self._fd, data)
+            if written != len(data):
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        except OSError as err:
+            with contextlib.suppress(OSError, UnboundLocalError):
+                os.ftruncate(self._fd, size)
+            raise write_error(err, self.path) from None
 
     def close(self) -> None:
-        self._file.close()
+        os.close(self._fd)
 
 
 def truncate_csv(path: Path, max_step: int) -> None:
@@ -47,11 +67,16 @@ def truncate_csv(path: Path, max_step: int) -> None:
         return
     kept = [rows[0]] + [r for r in rows[1:] if r and int(r[0]) <= max_step]
     tmp = path.with_suffix(path.suffix + ".tmp")
-    with open(tmp, "w", newline="") as f:
-        csv.writer(f).writerows(kept)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w", newline="") as f:
+            csv.writer(f).writerows(kept)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as err:
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+        raise write_error(err, path) from None
 
 
 def read_csv(path: Path) -> list[dict[str, str]]:
@@ -152,8 +177,57 @@ def _summary_writer() -> type:
     return SummaryWriter
 
 
+class _GuardedEvents:
+    """Stands in for tensorboardX's events writer: an OSError in its background thread (no space left)
+    is kept for the loop to raise as one line, and later events are dropped instead of raising again
+    (in that thread, at exit)."""
+
+    def __init__(self, inner: Any, path: Path) -> None:
+        self._inner, self.path = inner, path
+        self.error: OSError | None = None
+
+    def _guard(self, method: str, *args: Any) -> Any:
+        if self.error is None:
+            try:
+                return getattr(self._inner, method)(*args)
+            except OSError as err:
+                self.error = err
+        return None
+
+    def write_event(self, event: Any) -> Any:
+        return self._guard("write_event", event)
+
+    def flush(self) -> Any:
+        return self._guard("flush")
+
+    def close(self) -> Any:
+        if self.error is None:
+            return self._guard("close")
+        with contextlib.suppress(OSError):  # the buffered bytes cannot go anywhere: drop them
+            self._inner._py_recordio_writer._writer.close()
+        return None
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._inner, name)
+
+
+def _guard_events(writer: Any, path: Path) -> _GuardedEvents | None:
+    """Put a _GuardedEvents around a SummaryWriter's events writer (tensorboardX >= 2.6's layout)."""
+    events = getattr(getattr(writer, "file_writer", None), "event_writer", None)
+    if events is None or not hasattr(events, "_ev_writer") or not hasattr(events, "_worker"):
+        return None
+    guard = _GuardedEvents(events._ev_writer, path)
+    events._ev_writer = guard
+    events._worker._record_writer = guard
+    return guard
+
+
 class RunLogger:
-    """eval.csv, episodes.csv and TensorBoard scalars of one run directory."""
+    """eval.csv, episodes.csv and TensorBoard scalars of one run directory.
+
+    Every write either lands or raises WriteError; TensorBoard's, which happen in tensorboardX's
+    thread, are raised at the next ``check`` (called at each evaluation and log step).
+    """
 
     def __init__(self, run_dir: Path, resume_step: int | None = None) -> None:
         SummaryWriter = _summary_writer()  # noqa: N806 - a class
@@ -163,7 +237,16 @@ class RunLogger:
             truncate_csv(run_dir / "episodes.csv", resume_step)
         self.eval = CsvLog(run_dir / "eval.csv", EVAL_COLUMNS)
         self.episodes = CsvLog(run_dir / "episodes.csv", EPISODE_COLUMNS)
-        self.tb = SummaryWriter(str(run_dir / "tb"), purge_step=resume_step, flush_secs=30)
+        try:
+            self.tb = SummaryWriter(str(run_dir / "tb"), purge_step=resume_step, flush_secs=30)
+        except OSError as err:
+            raise write_error(err, run_dir / "tb") from None
+        self._events = _guard_events(self.tb, run_dir / "tb")
+
+    def check(self) -> None:
+        """Raise WriteError if TensorBoard's thread could not write its events."""
+        if self._events is not None and self._events.error is not None:
+            raise write_error(self._events.error, self._events.path)
 
     def episode(self, step: int, ret: float, length: int) -> None:
         self.episodes.write(step, f"{ret:.6g}", length)
@@ -171,6 +254,7 @@ class RunLogger:
         self.tb.add_scalar("train/episode_length", length, step)
 
     def evaluation(self, step: int, returns: Any, wall_s: float) -> None:
+        self.check()
         self.eval.write(
             step,
             f"{returns.mean():.6g}",
@@ -184,11 +268,20 @@ class RunLogger:
         self.tb.add_scalar("eval/return_std", float(returns.std()), step)
 
     def scalars(self, step: int, values: dict[str, float]) -> None:
+        self.check()
         for name, value in values.items():
             if value == value:  # skip NaN (e.g. no actor update in the window)
                 self.tb.add_scalar(name, value, step)
 
     def close(self) -> None:
-        self.eval.close()
-        self.episodes.close()
-        self.tb.close()
+        """Close every file; the first failure (e.g. TensorBoard's last flush) is raised after all closed."""
+        first: OSError | None = None
+        for close in (self.eval.close, self.episodes.close, self.tb.close):
+            try:
+                close()
+            except OSError as err:
+                first = first or err
+        if first is None and self._events is not None:
+            first = self._events.error
+        if first is not None:
+            raise write_error(first, getattr(first, "filename", None) or "the run's logs")

@@ -18,6 +18,7 @@ warm-start, time; wrappers' counters; the env's own RNG) without reaching into i
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import functools
 import signal
@@ -35,9 +36,19 @@ import numpy as np
 from td3 import checkpoint, rundir
 from td3.config import TD3Config, preset
 from td3.envs import EnvLike, env_name, make_env, space_info
-from td3.errors import CheckpointError, ConfigError, EnvError, NonFiniteError
+from td3.errors import (
+    CheckpointError,
+    ConfigError,
+    EnvError,
+    MemoryLimitError,
+    NonFiniteError,
+    TD3Error,
+    WriteError,
+    write_error,
+)
 from td3.evaluate import evaluate
 from td3.logs import Progress, RunLogger
+from td3.memory import check_buffer
 from td3.networks import act_on_host
 from td3.policy import Policy, train_state_from
 from td3.replay import ReplayBuffer
@@ -196,8 +207,10 @@ def train(
         "config": config.to_dict(),
         "spaces": space_info(train_env),
     }
-    rundir.create(run_dir, record)
-    return _Run(run_dir, record, config, train_env, env, hooks).run(steps, restored=None, show=progress)
+    _check_memory(config, record["spaces"])
+    with rundir.lock(run_dir):
+        rundir.create(run_dir, record)
+        return _Run(run_dir, record, config, train_env, env, hooks).run(steps, restored=None, show=progress)
 
 
 def resume(
@@ -214,7 +227,6 @@ def resume(
     """
     run_dir = Path(run_dir)
     record = rundir.read_config(run_dir)
-    groups, meta = checkpoint.load(run_dir / "checkpoints")
     try:
         config = TD3Config.from_dict(record["config"])
     except (KeyError, TypeError) as err:
@@ -222,18 +234,26 @@ def resume(
     env_like: EnvLike | None = env if env is not None else record.get("env_id")
     if env_like is None:
         raise EnvError(f"{run_dir} was trained on a custom env; resume it from Python: resume(DIR, env=...)")
-    train_env = make_env(env_like)
-    if space_info(train_env) != record["spaces"]:
-        raise CheckpointError(
-            f"the env's spaces {space_info(train_env)['observation_space']} / "
-            f"{space_info(train_env)['action_space']} do not match the run's "
-            f"{record['spaces']['observation_space']} / {record['spaces']['action_space']}"
-        )
-    target = steps if steps is not None else int(record["steps"])
-    if target < meta["step"]:
-        raise ConfigError(f"--steps {target} is below the checkpoint's step {meta['step']}")
-    record["steps"] = target  # written to config.json only once the checkpoint has loaded
-    return _Run(run_dir, record, config, train_env, env_like, hooks).run(target, (groups, meta), progress)
+    _check_memory(config, record["spaces"])
+    with rundir.lock(run_dir):  # before reading the checkpoint: a live writer may be replacing it
+        groups, meta = checkpoint.load(run_dir / "checkpoints")
+        target = steps if steps is not None else int(record["steps"])
+        if target < meta["step"]:
+            raise ConfigError(f"--steps {target} is below the checkpoint's step {meta['step']}")
+        train_env = make_env(env_like)
+        if space_info(train_env) != record["spaces"]:
+            raise CheckpointError(
+                f"the env's spaces {space_info(train_env)['observation_space']} / "
+                f"{space_info(train_env)['action_space']} do not match the run's "
+                f"{record['spaces']['observation_space']} / {record['spaces']['action_space']}"
+            )
+        record["steps"] = target  # written to config.json only once the checkpoint has loaded
+        return _Run(run_dir, record, config, train_env, env_like, hooks).run(target, (groups, meta), progress)
+
+
+def _check_memory(config: TD3Config, spaces: dict[str, Any]) -> None:
+    """Refuse a replay buffer that cannot fit in memory, before it (or anything else) is made."""
+    check_buffer(config.buffer_size, ReplayBuffer.row_bytes(int(spaces["obs_dim"]), int(spaces["act_dim"])))
 
 
 class _Run:
@@ -266,7 +286,14 @@ class _Run:
 
     def _fresh(self) -> Carry:
         state = self.agent.init(jax.random.PRNGKey(self.seed))  # steps 2-3
-        buffer = ReplayBuffer(self.config.buffer_size, self.agent.obs_dim, self.agent.act_dim)  # step 1
+        try:
+            buffer = ReplayBuffer(self.config.buffer_size, self.agent.obs_dim, self.agent.act_dim)  # step 1
+        except MemoryError:  # where the address space is limited (ulimit -v), numpy refuses it outright
+            raise MemoryLimitError(
+                f"cannot allocate a replay buffer of buffer_size={self.config.buffer_size:,} "
+                f"({ReplayBuffer.row_bytes(self.agent.obs_dim, self.agent.act_dim)} bytes a transition): "
+                "lower it with --set buffer_size=N"
+            ) from None
         rng = np.random.default_rng(self.seed)
         reset_seed = int(rng.integers(2**31))
         obs, _ = self.env.reset(seed=reset_seed)
@@ -333,40 +360,65 @@ class _Run:
 
     # -- the loop ----------------------------------------------------------------------------
 
+    def _write_failure(self, err: OSError, step: int) -> str:
+        """One line: what could not be written, at which step, the last good checkpoint, how to go on."""
+        try:
+            folder = checkpoint.latest(self.run_dir / "checkpoints")
+        except TD3Error:
+            folder = None
+        where = f"{write_error(err, self.run_dir)} (at step {step})"
+        if folder is None or not folder.is_dir():
+            return f"{where}; no checkpoint was written yet, so start the run again once it is fixed"
+        good = int(folder.name.removeprefix("step_"))
+        return (
+            f"{where}; the last good checkpoint is step {good} ({folder}); once fixed, continue with "
+            f"`td3 train --resume {self.run_dir}`"
+        )
+
     def _eval_policy(self, state: TrainState) -> Callable[[np.ndarray], np.ndarray]:
         return lambda obs: np.asarray(self._act(state.actor, obs))
 
     def run(self, steps: int, restored: Any, show: bool) -> TrainResult:
         carry = self._fresh() if restored is None else self._restore(*restored)
-        if restored is not None and rundir.read_config(self.run_dir)["steps"] != steps:
-            rundir.write_json_atomic(self.run_dir / "config.json", self.record)  # --steps extended the run
-        logger = RunLogger(self.run_dir, resume_step=carry.t if restored is not None else None)
         bar = Progress(steps, carry.t, self.record["env_name"], enabled=show)
-        bar.message(f"run directory: {self.run_dir}")
-        if self.config.start_steps >= steps > carry.t:
-            bar.message(
-                f"note: start_steps ({self.config.start_steps}) >= steps ({steps}): this run only takes "
-                "random actions and never learns; lower it with --set start_steps=N"
-            )
+        logger: RunLogger | None = None
         stop = _StopFlag()
         try:
+            if restored is not None and rundir.read_config(self.run_dir)["steps"] != steps:
+                rundir.write_json_atomic(self.run_dir / "config.json", self.record)  # --steps extended it
+            logger = RunLogger(self.run_dir, resume_step=carry.t if restored is not None else None)
+            bar.message(f"run directory: {self.run_dir}")
+            if self.config.start_steps >= steps > carry.t:
+                bar.message(
+                    f"note: start_steps ({self.config.start_steps}) >= steps ({steps}): this run only "
+                    "takes random actions and never learns; lower it with --set start_steps=N"
+                )
             with stop:
                 last_returns = self._loop(carry, steps, logger, bar, stop)
+            logger, closing = None, logger
+            closing.close()
+            if stop.raised:
+                rundir.set_status(self.run_dir, "interrupted", carry.t, f"stopped by {stop.raised}")
+                bar.message(
+                    f"stopped at step {carry.t} ({stop.raised}); continue: td3 train --resume {self.run_dir}"
+                )
+            else:
+                rundir.set_status(self.run_dir, "complete", carry.t)
         except BaseException as err:
+            if logger is not None:
+                with contextlib.suppress(OSError):  # the error being raised says more than this one
+                    logger.close()
+            if isinstance(err, WriteError):  # the disk or the directory failed: say where things stand
+                err = WriteError(self._write_failure(err, carry.t))
             status = "interrupted" if isinstance(err, KeyboardInterrupt) else "failed"
             message = str(err).splitlines()[0] if str(err) else type(err).__name__
-            rundir.set_status(self.run_dir, status, carry.t, message)
+            with contextlib.suppress(OSError):  # status.json too may be impossible to write
+                rundir.set_status(self.run_dir, status, carry.t, message)
+            if isinstance(err, WriteError):
+                raise err from None
             raise
         finally:
             bar.close()
-            logger.close()
-        if stop.raised:
-            rundir.set_status(self.run_dir, "interrupted", carry.t, f"stopped by {stop.raised}")
-            bar.message(
-                f"stopped at step {carry.t} ({stop.raised}); continue: td3 train --resume {self.run_dir}"
-            )
-        else:
-            rundir.set_status(self.run_dir, "complete", carry.t)
         return TrainResult(
             self.run_dir,
             self.agent,

@@ -9,6 +9,7 @@ without pyplot, so it never touches the caller's matplotlib backend.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import math
 import os
@@ -20,7 +21,7 @@ import numpy as np
 
 from td3 import rundir
 from td3.config import preset
-from td3.errors import RunDirError, TD3Error
+from td3.errors import RunDirError, TD3Error, write_error
 
 # Fields that change what is logged or saved, not what is learned: runs differing only here are one setting.
 _BOOKKEEPING = ("checkpoint_every", "log_every")
@@ -262,11 +263,14 @@ def plot_runs(
     ax.set_title(title if title is not None else " / ".join(sorted(envs)), fontsize=13)
 
     out = Path(out_path)
-    out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.stem}.tmp{os.getpid()}.png")
     try:
+        out.parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(tmp, format="png")
         os.replace(tmp, out)
+    except OSError as err:
+        raise write_error(err, out) from None
     finally:
-        tmp.unlink(missing_ok=True)
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
     return out

@@ -42,6 +42,15 @@ class ReplayBuffer:
         self.finals = 0  # episode ends ever added (sets the final_obs ring's row)
         self._episode_open = False
 
+    @staticmethod
+    def row_bytes(obs_dim: int, act_dim: int) -> int:
+        """Memory one stored transition takes: its observation, action, reward, flag and two row indices.
+
+        An episode's last transition also keeps its next observation (obs_dim * 4 more bytes, once per
+        episode), not counted here.
+        """
+        return 4 * (obs_dim + act_dim + 2) + 2 * 8
+
     def __len__(self) -> int:
         return self.size
 

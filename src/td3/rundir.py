@@ -1,22 +1,29 @@
 """The run directory: its name, config.json, status.json, and the refusal to overwrite a run.
 
+One process writes a run directory at a time: the writer holds an ``fcntl.flock`` on ``.lock``,
+which the OS releases when the process ends, however it ends (a lock left by ``kill -9`` never
+blocks a resume). Readers (``td3 eval``, ``video``, ``plot``, ``td3.load``) take no lock.
 ``status.json`` says whether the run is ``running``, ``interrupted``, ``failed`` or ``complete``,
 so a directory left by a crash never looks like a finished run.
 """
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
+import fcntl
 import json
 import os
 import platform
+from collections.abc import Iterator
 from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from td3.errors import RunDirError
+from td3.errors import RunDirError, write_error
 
 RUN_FORMAT = "td3-run/1"
+LOCK_FILE = ".lock"
 
 
 def default_run_dir(env_name: str, preset: str, seed: int, root: Path = Path("runs")) -> Path:
@@ -26,13 +33,22 @@ def default_run_dir(env_name: str, preset: str, seed: int, root: Path = Path("ru
 
 
 def write_json_atomic(path: Path, data: Any) -> None:
+    """Replace ``path`` with ``data`` as JSON (temp file, fsync, rename); WriteError if it cannot be written.
+
+    A failed write leaves the old file as it was and no temp file behind.
+    """
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump(data, f, indent=2)
-        f.write("\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w") as f:
+            json.dump(data, f, indent=2)
+            f.write("\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as err:
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+        raise write_error(err, path) from None
 
 
 def versions() -> dict[str, str]:
@@ -46,13 +62,19 @@ def versions() -> dict[str, str]:
 
 
 def create(path: Path, record: dict[str, Any]) -> None:
-    """Make a new run directory holding config.json; refuse one that already holds anything."""
-    if path.exists() and (not path.is_dir() or any(path.iterdir())):
+    """Make a new run directory holding config.json; refuse one that already holds anything.
+
+    The caller holds the directory's ``lock`` (which made it).
+    """
+    if path.exists() and (not path.is_dir() or any(p.name != LOCK_FILE for p in path.iterdir())):
         raise RunDirError(
             f"{path} already holds files; continue that run with `td3 train --resume {path}` "
             "or choose another --out"
         )
-    path.mkdir(parents=True, exist_ok=True)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise write_error(err, path) from None
     write_json_atomic(path / "config.json", {"format": RUN_FORMAT, **record, "versions": versions()})
     set_status(path, "running", step=0)
 
@@ -78,3 +100,35 @@ def set_status(path: Path, status: str, step: int, message: str = "") -> None:
     if message:
         record["message"] = message
     write_json_atomic(path / "status.json", record)
+
+
+@contextlib.contextmanager
+def lock(path: Path) -> Iterator[None]:
+    """Hold the run directory's writer lock (making the directory); RunDirError naming the holder if taken."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        fd = os.open(path / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as err:
+        raise write_error(err, path / LOCK_FILE) from None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise RunDirError(
+                f"{path} is being written by another td3 process ({_holder(fd)}); wait for it to finish "
+                f"or stop it, then continue with `td3 train --resume {path}`"
+            ) from None
+        with contextlib.suppress(OSError):  # who holds it, for the message above; the lock works without
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, json.dumps({"pid": os.getpid(), "host": platform.node()}).encode(), 0)
+        yield
+    finally:
+        os.close(fd)  # releases the flock
+
+
+def _holder(fd: int) -> str:
+    try:
+        info = json.loads(os.pread(fd, 4096, 0))
+        return f"pid {int(info['pid'])} on {info['host']}"
+    except (OSError, ValueError, KeyError, TypeError):
+        return "pid unknown"

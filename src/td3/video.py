@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from td3 import rundir
-from td3.errors import ConfigError, EnvError, RenderError, TD3Error
+from td3.errors import ConfigError, EnvError, RenderError, TD3Error, write_error
 
 BACKENDS = ("osmesa", "egl", "glfw")
 INSTALL_OSMESA = "apt-get install libosmesa6 libgl1 (Debian/Ubuntu)"
@@ -279,6 +279,8 @@ def write_video(
             writer.close()
             writer = None
         os.replace(tmp, out)
+    except OSError as err:  # no space, a read-only directory (ffmpeg's broken pipe included)
+        raise write_error(err, out) from None
     finally:
         if writer is not None:
             with contextlib.suppress(Exception):
