@@ -337,3 +337,26 @@ def test_a_second_writer_is_refused_and_a_killed_one_does_not_block(tmp_path) ->
     td3.resume(run, steps=step + 300, progress=False)
     assert _status(run) == {**_status(run), "status": "complete", "step": step + 300}
     assert _eval_rows(run)[-1][0] == str(step + 300)
+
+
+def test_no_space_for_the_curve_after_training_keeps_the_final_checkpoint(tmp_path, monkeypatch) -> None:
+    from matplotlib.figure import Figure
+    from typer.testing import CliRunner
+
+    from td3.cli import app
+
+    def full(self, *_args, **_kwargs):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(Figure, "savefig", full)
+    run = tmp_path / "run"
+    sets = ["hidden_sizes=16,16", "start_steps=100", "batch_size=32", "eval_every=200", "eval_episodes=1"]
+    args = ["train", "Pendulum-v1", "--steps", "200", "--out", str(run), "--no-video", "--quiet"]
+    result = CliRunner().invoke(app, [*args, *[x for s in sets for x in ("--set", s)]])
+    assert result.exit_code == 1
+    assert result.stderr.splitlines() == [
+        f"td3: error: could not write {run}/curve.png: No space left on device; training finished and its "
+        f"final checkpoint is intact; once fixed: td3 plot {run} --out {run}/curve.png"
+    ]
+    assert td3.load(run).step == 200 and _status(run)["status"] == "complete"
+    assert not list(run.glob(".*tmp*"))
