@@ -1,10 +1,12 @@
 """td3: TD3 (Fujimoto et al. 2018) for Gymnasium continuous control, in JAX."""
 
+from td3 import export  # callable: td3.export(DIR, path); onnx is imported only when used
 from td3.config import PRESETS, TD3Config, preset
 from td3.errors import (
     CheckpointError,
     ConfigError,
     EnvError,
+    ExportError,
     NonFiniteError,
     RenderError,
     RunDirError,
@@ -20,6 +22,7 @@ __all__ = [
     "CheckpointError",
     "ConfigError",
     "EnvError",
+    "ExportError",
     "Hooks",
     "NonFiniteError",
     "Policy",
@@ -28,6 +31,7 @@ __all__ = [
     "TD3Config",
     "TD3Error",
     "TrainResult",
+    "export",
     "load",
     "preset",
     "resume",

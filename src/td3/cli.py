@@ -1,4 +1,4 @@
-"""The ``td3`` command: train, eval, video, plot."""
+"""The ``td3`` command: train, eval, video, plot, export."""
 
 from __future__ import annotations
 
@@ -230,6 +230,38 @@ def plot(
     with _user_errors():
         path = plot_runs(run_dirs, out, ref=ref, title=title, ref_label=ref_label, max_step=max_step)
     typer.echo(f"wrote {path}")
+
+
+@app.command("export")
+def export_(
+    run_dir: Annotated[Path, typer.Argument(help="a run directory written by td3 train")],
+    out: Annotated[
+        Path | None, typer.Option(help="file to write [default: RUN_DIR/policy.onnx, or policy.npz]")
+    ] = None,
+    format_: Annotated[
+        str | None,
+        typer.Option("--format", help="onnx or npz [default: npz for an --out ending in .npz, else onnx]"),
+    ] = None,
+    force: Annotated[bool, typer.Option("--force", help="overwrite an existing --out")] = False,
+) -> None:
+    """Export the deterministic policy for use without JAX: ONNX (onnxruntime, C++, browsers) or npz.
+
+    Observation in, action out in the env's own units, float32, any batch size; the file carries the
+    env id, spaces, checkpoint step and config digest. ONNX needs pip install -e ".[export]".
+    """
+    from td3.export import export, infer_format
+
+    with _user_errors():
+        fmt = infer_format(out if out is not None else "", format_)
+        result = export(run_dir, out if out is not None else run_dir / f"policy.{fmt}", fmt, force=force)
+    meta = result.metadata
+    size = result.path.stat().st_size
+    typer.echo(
+        f"wrote {result.path} ({result.format}, {size / 1024:.0f} KiB): {meta['env_name']} at step "
+        f"{meta['step']}, obs {meta['obs_dim']} -> action {meta['act_dim']}"
+    )
+    for note in result.notes:
+        typer.echo(f"td3: note: {note}", err=True)
 
 
 def main() -> None:

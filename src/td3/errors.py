@@ -28,3 +28,7 @@ class CheckpointError(TD3Error, ValueError):
 
 class RenderError(TD3Error, RuntimeError):
     """An environment that cannot render frames (no offscreen OpenGL, missing renderer package)."""
+
+
+class ExportError(TD3Error, ValueError):
+    """A policy that cannot be exported as asked (existing output, unknown format, missing extra)."""
