@@ -6,7 +6,7 @@ from [-1, 1] to the action bounds as ``a * scale + offset`` with scale = (high -
 offset = (high + low) / 2 (for the MuJoCo tasks' [-1, 1] bounds: scale 1, offset 0, an exact identity).
 Everything is float32 with a dynamic batch dimension.
 
-- ONNX (``format="onnx"``): a graph of Gemm, Relu, Tanh, Mul and Add at opset 17, built with the
+- ONNX (``format="onnx"``): a graph of Gemm, Relu, Tanh, Clip, Mul and Add at opset 17, built with the
   ``onnx`` package's own helpers (no exporter: the actor is four ops a layer, and jax2onnx would add
   28 packages and downgrade orbax-checkpoint). Run it with onnxruntime, in C++, C#, Java or a browser.
 - npz (``format="npz"``): ``kernel_<i>``, ``bias_<i>``, ``scale``, ``offset`` and ``metadata`` (JSON),
@@ -138,7 +138,7 @@ def affine(meta: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
 
 
 def onnx_model(layers: list[tuple[np.ndarray, np.ndarray]], meta: dict[str, Any]) -> Any:
-    """The actor as an ``onnx.ModelProto``: Gemm+Relu per hidden layer, Gemm, Tanh, Mul, Add."""
+    """The actor as an ``onnx.ModelProto``: Gemm+Relu per hidden layer, Gemm, Tanh, Clip, Mul, Add."""
     onnx = _require_onnx()
     from onnx import TensorProto, helper, numpy_helper
 
@@ -152,8 +152,11 @@ def onnx_model(layers: list[tuple[np.ndarray, np.ndarray]], meta: dict[str, Any]
         if i < len(layers) - 1:
             nodes.append(helper.make_node("Relu", [x], [f"h_{i}"], name=f"relu_{i}"))
             x = f"h_{i}"
+    inits += [numpy_helper.from_array(np.float32(v), k) for k, v in (("minus_one", -1.0), ("one", 1.0))]
     nodes += [
-        helper.make_node("Tanh", [x], ["normalized"], name="tanh"),  # pi_phi(s) in [-1, 1]
+        helper.make_node("Tanh", [x], ["tanh"], name="tanh"),  # pi_phi(s)
+        # onnxruntime's tanh approximation can return 1.0000002 (JAX's never exceeds 1): clip to [-1, 1].
+        helper.make_node("Clip", ["tanh", "minus_one", "one"], ["normalized"], name="clip"),
         helper.make_node("Mul", ["normalized", "scale"], ["scaled"], name="scale"),
         helper.make_node("Add", ["scaled", "offset"], ["action"], name="offset"),
     ]
