@@ -282,6 +282,15 @@ def test_bad_input_is_refused_in_one_line(asym_run, tmp_path) -> None:
     (state,) = (broken / "checkpoints").glob("step_*/state.npz")
     state.write_bytes(state.read_bytes()[:500])
     assert_refused([str(broken), "--out", str(out / "p.npz")], "is corrupt or truncated", out, set())
+    # a checkpoint whose actor holds a NaN (a diverged run)
+    nan = tmp_path / "nan"
+    shutil.copytree(asym_run, nan)
+    (state,) = (nan / "checkpoints").glob("step_*/state.npz")
+    with np.load(state, allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files}
+    arrays[".actor['params']['MLP_0']['Linear_1']['kernel']"][0, 0] = np.nan
+    np.savez(state, **arrays)
+    assert_refused([str(nan), "--out", str(out / "p.npz")], "holds NaN or inf weights", out, set())
     # an unknown format
     assert_refused(
         [str(asym_run), "--format", "tflite", "--out", str(out / "p")], "unknown export format", out, set()
