@@ -30,6 +30,10 @@ class RenderError(TD3Error, RuntimeError):
     """An environment that cannot render frames (no offscreen OpenGL, missing renderer package)."""
 
 
+class ExportError(TD3Error, ValueError):
+    """A policy that cannot be exported as asked (existing output, unknown format, missing extra)."""
+
+
 class WriteError(TD3Error, OSError):
     """A file td3 could not write: no space left, a read-only or vanished directory, a quota."""
 
