@@ -17,7 +17,7 @@ from typer.testing import CliRunner
 
 import td3
 from td3.cli import app
-from td3.evaluate import evaluate_run
+from td3.evaluate import EVAL_BATCH, evaluate_run
 from td3.export import NumpyPolicy, actor_layers, numpy_policy, read_metadata
 
 needs_ort = pytest.mark.needs_module("onnxruntime", 'the extra: pip install -e ".[export]"')
@@ -203,8 +203,15 @@ def test_ant_export_matches_td3_eval(ant_run, tmp_path) -> None:
     session = ort_session(td3.export(ant_run, tmp_path / "p.onnx").path)
     policy = td3.load(ant_run).policy
     (want,), (length,), _ = evaluate_run(ant_run, episodes=1, seed=1003)
-    # td3 eval's episode, replayed: Ant's bounds are [-1, 1], so td3 eval steps the env with the tanh output.
-    replay, actions, seen = episode("Ant-v5", policy.normalized, 1003)
+
+    # td3 eval's episode, replayed: Ant's bounds are [-1, 1], so td3 eval steps the env with the tanh output,
+    # computed in a batch of EVAL_BATCH rows (the rest padding).
+    def as_td3_eval(obs: np.ndarray) -> np.ndarray:
+        return policy.normalized(np.concatenate([obs, np.zeros((EVAL_BATCH - 1, obs.shape[1]), np.float32)]))[
+            :1
+        ]
+
+    replay, actions, seen = episode("Ant-v5", as_td3_eval, 1003)
     assert replay == want and len(seen) == length
     onnx_actions = session.run(None, {"obs": seen})[0]
     assert_close(onnx_actions, actions, rounding_bound(ant_run, seen))

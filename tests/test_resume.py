@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 import td3
+from td3 import checkpoint
 from td3.errors import CheckpointError, RunDirError
 
 
@@ -225,3 +226,19 @@ def test_kill_9_loses_at_most_the_steps_since_the_last_checkpoint(tmp_path) -> N
         np.concatenate([np.ravel(x) for x in jax.tree.leaves(td3.load(out).policy.actor)]),
     )
     assert _eval_rows(out) == _eval_rows(tmp_path / "straight")
+
+
+def test_load_reads_only_the_networks(finished_run) -> None:
+    groups, meta = checkpoint.load(finished_run / "checkpoints", only=("state",))
+    assert sorted(groups) == ["state"] and meta["step"] == 600
+    full, _ = checkpoint.load(finished_run / "checkpoints")
+    assert {"state", "replay"} <= set(full)
+
+
+def test_an_episode_return_does_not_depend_on_how_many_are_asked(finished_run) -> None:
+    """Every policy call has the same batch shape, so episode i is the same in td3 eval --episodes 1 and 3."""
+    from td3.evaluate import evaluate_run
+
+    one, _, _ = evaluate_run(finished_run, episodes=1, seed=50)
+    three, _, _ = evaluate_run(finished_run, episodes=3, seed=50)
+    assert one[0] == three[0]

@@ -125,8 +125,13 @@ def latest(root: Path) -> Path | None:
     return root / name
 
 
-def load(root: Path) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, Any]]:
-    """Read the latest checkpoint under ``root``: (groups of arrays, meta). Raises CheckpointError."""
+def load(
+    root: Path, only: tuple[str, ...] | None = None
+) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, Any]]:
+    """Read the latest checkpoint under ``root``: (groups of arrays, meta). Raises CheckpointError.
+
+    ``only`` names the groups to read (e.g. ``("state",)`` to act, without the replay buffer).
+    """
     folder = latest(root)
     if folder is None:
         raise CheckpointError(f"no checkpoint in {root}; the run stopped before its first one")
@@ -138,6 +143,8 @@ def load(root: Path) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, Any]]:
         raise CheckpointError(f"{folder} is not a td3 checkpoint (format {FORMAT} expected)")
     groups = {}
     for group in meta["groups"]:
+        if only is not None and group not in only:
+            continue
         path = folder / f"{group}.npz"
         try:
             with np.load(path, allow_pickle=False) as data:

@@ -16,6 +16,9 @@ import numpy as np
 from td3.errors import NonFiniteError
 
 BatchPolicy = Callable[[np.ndarray], np.ndarray]
+# Envs run side by side at most, and the rows of every policy call: a fixed batch, so that episode i's
+# actions (XLA's rounding can differ between batch shapes) do not depend on how many episodes are asked.
+EVAL_BATCH = 10
 
 
 def evaluate(
@@ -23,13 +26,13 @@ def evaluate(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Returns and lengths of ``episodes`` deterministic episodes.
 
-    ``policy`` maps a (len(envs), obs_dim) batch to actions in the envs' action units; rows of
-    finished envs are padding, so the batch shape (and any jit cache) never changes.
+    ``policy`` maps a (max(len(envs), EVAL_BATCH), obs_dim) batch to actions in the envs' action
+    units; rows of finished or absent envs are padding, so the batch shape never changes.
     """
     n = len(envs)
     returns = np.zeros(episodes, np.float64)
     lengths = np.zeros(episodes, np.int64)
-    obs = np.zeros((n, int(np.prod(envs[0].observation_space.shape))), np.float32)
+    obs = np.zeros((max(n, EVAL_BATCH), int(np.prod(envs[0].observation_space.shape))), np.float32)
     slot_episode = [-1] * n  # which episode each env is running, -1 = idle
     next_episode = 0
 
@@ -76,6 +79,6 @@ def evaluate_run(
     env_id = loaded.record.get("env_id")
     if env_id is None:
         raise EnvError(f"{run_dir} was trained on a custom env; evaluate it from Python with td3.load")
-    envs = [make_env(env_id) for _ in range(min(episodes, 10))]
+    envs = [make_env(env_id) for _ in range(min(episodes, EVAL_BATCH))]
     returns, lengths = evaluate(loaded.policy.normalized, envs, episodes, seed)
     return returns, lengths, loaded.step

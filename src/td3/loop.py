@@ -46,7 +46,7 @@ from td3.errors import (
     WriteError,
     write_error,
 )
-from td3.evaluate import evaluate
+from td3.evaluate import EVAL_BATCH, evaluate
 from td3.logs import Progress, RunLogger
 from td3.memory import check_buffer
 from td3.networks import act_on_host
@@ -81,7 +81,6 @@ def _update_round(
 
 
 EVAL_SEED_OFFSET = 100  # the eval env is seeded seed + 100, as in the authors' code
-MAX_PARALLEL_EVAL_ENVS = 10
 
 
 @dataclass
@@ -276,7 +275,7 @@ class _Run:
         self.seed = int(record["seed"])
         self.low = np.asarray(spaces["action_low"], np.float32)
         self.high = np.asarray(spaces["action_high"], np.float32)
-        n_eval = min(config.eval_episodes, MAX_PARALLEL_EVAL_ENVS)
+        n_eval = min(config.eval_episodes, EVAL_BATCH)
         self.eval_envs = [_eval_env(env_like) for _ in range(n_eval)]
         self._update_and_act = functools.partial(_update_and_act, self.agent)
         self._update_round = functools.partial(_update_round, self.agent)

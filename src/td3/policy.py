@@ -28,6 +28,8 @@ class Policy:
     def __init__(self, agent: TD3, actor: Any, low: np.ndarray, high: np.ndarray) -> None:
         self.agent, self.actor = agent, actor
         self.low, self.high = np.asarray(low, np.float32), np.asarray(high, np.float32)
+        # a * scale + offset: exactly the identity for [-1, 1] bounds (the MuJoCo tasks), as td3 export's.
+        self._scale, self._offset = (self.high - self.low) / 2, (self.high + self.low) / 2
         self._act = functools.partial(_act, agent)
 
     def normalized(self, obs: np.ndarray) -> np.ndarray:
@@ -40,7 +42,7 @@ class Policy:
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         a = self.normalized(obs)
-        return self.low + (a + 1.0) * 0.5 * (self.high - self.low)
+        return a * self._scale + self._offset
 
 
 @dataclass
@@ -66,7 +68,7 @@ def load(run_dir: str | Path) -> Loaded:
     """The trained policy of a run directory (from its latest checkpoint), without pickle."""
     run_dir = Path(run_dir)
     record = rundir.read_config(run_dir)
-    groups, meta = checkpoint.load(run_dir / "checkpoints")
+    groups, meta = checkpoint.load(run_dir / "checkpoints", only=("state",))  # not the replay buffer
     config = TD3Config.from_dict(record["config"])
     spaces = record["spaces"]
     agent = TD3(config, spaces["obs_dim"], spaces["act_dim"])
