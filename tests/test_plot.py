@@ -65,7 +65,7 @@ def test_curve_statistics(tmp_path: Path) -> None:
     c = curve(runs)
     table = np.stack([r.returns for r in runs])
     np.testing.assert_allclose(c.mean, table.mean(axis=0))
-    half = 4.303 * table.std(axis=0, ddof=1) / math.sqrt(3)
+    half = 4.302652729911275 * table.std(axis=0, ddof=1) / math.sqrt(3)  # scipy.stats.t.ppf(0.975, 2)
     np.testing.assert_allclose(c.high - c.mean, half, rtol=1e-9)
     assert "95%" in c.band and c.seeds == [0, 1, 2]
 

@@ -18,29 +18,17 @@ from pathlib import Path
 
 import numpy as np
 
-from td3 import rundir
+from td3 import rundir, stats
 from td3.config import preset
 from td3.errors import RunDirError, TD3Error
 
 # Fields that change what is logged or saved, not what is learned: runs differing only here are one setting.
 _BOOKKEEPING = ("checkpoint_every", "log_every")
 
-# Two-sided 95% Student-t quantiles t_{0.975, df}, df = 1..30.
-_T975 = (
-    12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228,
-    2.201, 2.179, 2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086,
-    2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042,
-)  # fmt: skip
-
 
 def t975(df: int) -> float:
-    """The 97.5% quantile of Student's t with ``df`` degrees of freedom (table, then a series)."""
-    if df < 1:
-        raise ValueError(f"df must be >= 1, got {df}")
-    if df <= len(_T975):
-        return _T975[df - 1]
-    z = 1.959964  # Cornish-Fisher expansion around the normal quantile; error < 1e-4 for df > 30
-    return z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
+    """The 97.5% quantile of Student's t with ``df`` degrees of freedom (scipy.stats.t)."""
+    return stats.t_quantile(df, 0.95)
 
 
 @dataclass
@@ -82,6 +70,23 @@ def _shown(value: object) -> str:
     if isinstance(value, list):
         return ",".join(map(str, value))
     return str(value).lower() if isinstance(value, bool) else str(value)
+
+
+def find_runs(path: str | Path) -> list[Path]:
+    """``path`` itself if it is a run directory, else every run directory below it (e.g. a sweep's)."""
+    path = Path(path)
+    if (path / "config.json").is_file() or not path.is_dir():
+        return [path]  # read_run reports what is wrong with it
+    found = []
+    for config in sorted(path.rglob("config.json")):
+        try:
+            rundir.read_config(config.parent)
+        except RunDirError:
+            continue
+        found.append(config.parent)
+    if not found:
+        raise RunDirError(f"{path} is neither a td3 run directory nor holds any (no config.json below it)")
+    return found
 
 
 def read_run(path: str | Path) -> Run:
@@ -140,17 +145,13 @@ class Curve:
 def curve(runs: Sequence[Run]) -> Curve:
     """Mean over runs at the steps every run evaluated, with a min-max (n <= 2) or 95% t band (n >= 3)."""
     first = runs[0]
-    common = first.steps
-    for run in runs[1:]:
-        common = np.intersect1d(common, run.steps)
+    common, table = stats.seed_table(runs)  # the last row for a step wins (a resumed run may repeat one)
     if common.size == 0:
         dirs = ", ".join(str(r.path) for r in runs)
         raise RunDirError(
             f"runs of {first.env_name} ({first.setting}) share no evaluation step ({dirs}); "
             "give them the same eval_every"
         )
-    # The last row for a step wins (a resumed run may have re-evaluated it).
-    table = np.stack([r.returns[np.searchsorted(r.steps, common, side="right") - 1] for r in runs])
     mean = table.mean(axis=0)
     n = len(runs)
     if n == 1:
@@ -182,7 +183,7 @@ def plot_runs(
     """Plot the evaluation curves of ``run_dirs`` into the PNG ``out_path`` (written atomically).
 
     Runs with the same env and setting (preset plus changed fields) become one line (mean over seeds,
-    shaded band across seeds).
+    shaded band across seeds). A directory that is not a run stands for every run below it (a sweep).
     ``ref`` draws a dashed horizontal line labelled ``ref_label`` and its value (e.g. a paper's score).
     ``max_step`` keeps the evaluations up to that env step (e.g. to compare runs of different lengths).
     """
@@ -196,7 +197,7 @@ def plot_runs(
         raise RunDirError("no run directories given to plot")
     runs: list[Run] = []
     seen: set[Path] = set()
-    for d in run_dirs:
+    for d in [run for given in run_dirs for run in find_runs(given)]:
         resolved = Path(d).resolve()
         if resolved not in seen:
             seen.add(resolved)
