@@ -1,4 +1,4 @@
-"""The ``td3`` command: train, eval, video, plot."""
+"""The ``td3`` command: train, sweep, eval, video, plot."""
 
 from __future__ import annotations
 
@@ -166,6 +166,96 @@ def _usage_error(message: str) -> None:
     raise ConfigError(message)
 
 
+@app.command(epilog=_fields_epilog())
+def sweep(
+    env_ids: Annotated[
+        list[str] | None, typer.Argument(help="Gymnasium env ids to sweep over, e.g. Hopper-v5 Walker2d-v5")
+    ] = None,
+    seeds: Annotated[str, typer.Option(help="seeds of every setting, e.g. 0-4 or 0,1,5")] = "0",
+    preset: Annotated[str, typer.Option(help=f"settings to start from: {', '.join(PRESETS)}")] = "fujimoto",
+    set_: Annotated[
+        list[str] | None, typer.Option("--set", help="a field for every trial, field=value (repeatable)")
+    ] = None,
+    grid: Annotated[
+        list[str] | None,
+        typer.Option(help="a field's values, field=v1,v2 (repeatable; the settings are their product)"),
+    ] = None,
+    sample: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="a field drawn at random: field=loguniform:LOW:HIGH, uniform:LOW:HIGH or choice:A,B"
+        ),
+    ] = None,
+    samples: Annotated[int, typer.Option(help="settings drawn from the --sample specs", min=1)] = 1,
+    sample_seed: Annotated[int, typer.Option(help="seed of the --sample draws", min=0)] = 0,
+    scheduler: Annotated[
+        str | None, typer.Option(help="asha: stop trials early on return_mean (Tune's ASHA)")
+    ] = None,
+    steps: Annotated[int, typer.Option(help="env steps of every trial", min=1)] = 1_000_000,
+    out: Annotated[Path | None, typer.Option(help="the sweep's folder: DIR/<env>/<setting>/s<seed>/")] = None,
+    address: Annotated[
+        str | None, typer.Option(help="join a Ray cluster (HOST:PORT or auto) [default: a local Ray]")
+    ] = None,
+    cpus: Annotated[int | None, typer.Option(help="CPUs of the local Ray [default: all]", min=1)] = None,
+    cpus_per_trial: Annotated[int, typer.Option(help="CPU cores of each trial (XLA threads)", min=1)] = 1,
+    gpus_per_trial: Annotated[float, typer.Option(help="GPUs of each trial (may be a fraction)", min=0)] = 0,
+    max_failures: Annotated[
+        int, typer.Option(help="restarts of a trial whose process dies, from its checkpoint", min=0)
+    ] = 3,
+    resume: Annotated[Path | None, typer.Option(help="finish the stopped or killed sweep in DIR")] = None,
+    summary: Annotated[Path | None, typer.Option(help="print (and rewrite) the summary of DIR")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress output")] = False,
+) -> None:
+    """Train every (env, setting, seed) on Ray Tune, here or on a cluster; print a summary over seeds.
+
+    Each trial is a td3 run directory (td3 eval, video, plot and train --resume work on it). A trial
+    whose process dies restarts from its checkpoint; td3 sweep --resume DIR finishes a killed sweep.
+    DIR/summary.csv: per setting, the final return's mean and 95% t-interval over seeds, the IQM, the
+    paper's max over evaluations of the mean over seeds, wall time, failures and early stops.
+    """
+    from td3.config import parse_overrides
+    from td3.sweep import parse_grid, parse_samples, resume_sweep, summarize
+    from td3.sweep import sweep as run_sweep
+
+    with _user_errors():
+        if summary is not None or resume is not None:
+            if env_ids or out is not None or set_ or grid or sample or (summary and resume):
+                _usage_error("--resume DIR and --summary DIR take the sweep as configured: drop the rest")
+            if summary is not None:
+                result = summarize(summary)
+                typer.echo(result.table())
+            else:
+                result = resume_sweep(resume, address=address, cpus=cpus, quiet=quiet)
+        else:
+            if not env_ids:
+                _usage_error(
+                    "give the env ids to sweep (e.g. td3 sweep Pendulum-v1 --out DIR), or --resume DIR"
+                )
+            if out is None:
+                _usage_error("give the sweep's folder: --out DIR")
+            result = run_sweep(
+                env_ids,
+                seeds=seeds,
+                preset_name=preset,
+                sets=parse_overrides(set_ or []),
+                grid=parse_grid(grid or []),
+                sample=parse_samples(sample or []),
+                samples=samples,
+                sample_seed=sample_seed,
+                scheduler=scheduler,
+                steps=steps,
+                out=out,
+                address=address,
+                cpus=cpus,
+                cpus_per_trial=cpus_per_trial,
+                gpus_per_trial=gpus_per_trial,
+                max_failures=max_failures,
+                quiet=quiet,
+            )
+    if summary is None and any(r["failed"] for r in result.rows):
+        raise typer.Exit(1)
+
+
 @app.command("eval")
 def eval_(
     run_dir: Annotated[Path, typer.Argument(help="a run directory written by td3 train")],
@@ -212,7 +302,10 @@ def video(
 def plot(
     run_dirs: Annotated[
         list[Path],
-        typer.Argument(help="run directories; same env and setting (preset and --set changes) form one line"),
+        typer.Argument(
+            help="run directories, or folders holding them (a sweep's DIR); same env and setting "
+            "(preset and --set changes) form one line"
+        ),
     ],
     out: Annotated[Path, typer.Option(help="PNG file to write")] = Path("curve.png"),
     ref: Annotated[

@@ -1,0 +1,102 @@
+"""td3 sweep's input checks: every bad input is one line, before anything runs or is created (no Ray needed)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from td3.cli import app
+from td3.errors import ConfigError
+from td3.sweep import RAY_MISSING, parse_grid, parse_samples, plan
+
+runner = CliRunner()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--grid", "critc_lr=1e-3,3e-4"], "unknown config field 'critc_lr'; did you mean 'critic_lr'?"),
+        (
+            ["--grid", "critic_lr=3e-4,-1"],
+            "setting fujimoto,critic_lr=-1.0 on Pendulum-v1: critic_lr must be > 0",
+        ),
+        (["--grid", "batch_size=64,lots"], "batch_size must be an integer, got 'lots'"),
+        (["--grid", "critic_lr="], "--grid critic_lr= gives no values"),
+        (["--grid", "critic_lr=1e-3,0.001"], "--grid critic_lr repeats a value"),
+        (["--grid", "tau"], "--grid expects field=value1,value2"),
+        (["--set", "critic_lr=1e-3", "--grid", "critic_lr=1e-3,3e-4"], "critic_lr is set more than once"),
+        (
+            ["--set", "batch_size=1000", "--set", "buffer_size=10"],
+            "batch_size (1000) must be <= buffer_size (10)",
+        ),
+        (
+            ["--sample", "actor_lr=loguniform:1e-4"],
+            "--sample actor_lr=loguniform:1e-4: loguniform takes LOW:HIGH",
+        ),
+        (["--sample", "actor_lr=normal:0:1"], "--sample expects field=loguniform:LOW:HIGH"),
+        (["--sample", "actor_lr=loguniform:0:1"], "loguniform needs LOW > 0"),
+        (["--sample", "actor_lr=uniform:1:0.5"], "need finite LOW < HIGH"),
+        (["--sample", "tau=uniform:0.5:2", "--samples", "20"], "tau must be in (0, 1]"),
+        (["--samples", "3"], "--samples draws from --sample specs"),
+        (["--seeds", "0-x"], "--seeds expects a range like 0-3"),
+        (["--preset", "nope"], "unknown preset 'nope'"),
+        (["--scheduler", "pbt"], "unknown scheduler 'pbt'; choose asha"),
+    ],
+)
+def test_bad_input_is_one_line_and_creates_nothing(tmp_path: Path, args: list[str], message: str) -> None:
+    out = tmp_path / "sweep"
+    result = runner.invoke(app, ["sweep", "Pendulum-v1", "--steps", "1000", "--out", str(out), *args])
+    assert result.exit_code == 2, result.output
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("td3: error: ") and message in lines[0], result.output
+    assert not out.exists()
+
+
+def test_missing_ray_names_the_extra(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray raises ImportError, as without the extra
+    out = tmp_path / "sweep"
+    result = runner.invoke(app, ["sweep", "Pendulum-v1", "--steps", "1000", "--out", str(out)])
+    assert result.exit_code == 2
+    assert result.output.strip() == f"td3: error: {RAY_MISSING}" and '".[sweep]"' in RAY_MISSING
+    assert not out.exists()
+
+
+def test_an_existing_sweep_is_not_overwritten(tmp_path: Path) -> None:
+    (tmp_path / "sweep").mkdir()
+    (tmp_path / "sweep" / "sweep.json").write_text("{}")
+    result = runner.invoke(app, ["sweep", "Pendulum-v1", "--out", str(tmp_path / "sweep")])
+    assert result.exit_code == 2 and "td3 sweep --resume" in result.output
+
+
+def test_grid_and_samples_plan() -> None:
+    grid = parse_grid(["critic_lr=3e-4,1e-3", "hidden_sizes=64x64,32x32x32"])
+    assert grid == {"critic_lr": [3e-4, 1e-3], "hidden_sizes": [(64, 64), (32, 32, 32)]}
+    trials = plan(["Pendulum-v1", "Hopper-v5"], [0, 1, 2], "paper", {"tau": 0.01}, grid)
+    assert len(trials) == 2 * 4 * 3
+    first = trials[0]
+    assert first.setting == "paper,critic_lr=0.0003,hidden_sizes=64x64" and first.seed == 0
+    assert first.dir == "Pendulum-v1/paper,critic_lr=0.0003,hidden_sizes=64x64/s0"
+    assert first.overrides == {"tau": 0.01, "critic_lr": 3e-4, "hidden_sizes": (64, 64)}
+
+    spec = parse_samples(
+        ["actor_lr=loguniform:1e-4:1e-3", "batch_size=choice:64,256", "tau=uniform:0.001:0.01"]
+    )
+    drawn = plan(["Pendulum-v1"], [0, 1], sample=spec, samples=5, sample_seed=7)
+    again = plan(["Pendulum-v1"], [0, 1], sample=spec, samples=5, sample_seed=7)
+    assert drawn == again and len(drawn) == 10  # seeded: the same settings every time
+    settings = [t.overrides for t in drawn[::2]]
+    assert [t.overrides for t in drawn[1::2]] == settings  # both seeds of a setting share its values
+    for o in settings:
+        assert 1e-4 <= o["actor_lr"] <= 1e-3 and o["batch_size"] in (64, 256) and 0.001 <= o["tau"] <= 0.01
+        assert o["actor_lr"] == float(f"{o['actor_lr']:.3g}")  # the name shows the value exactly
+    assert drawn[0].setting.startswith("fujimoto,n0,actor_lr=") and drawn[2].setting.startswith(
+        "fujimoto,n1,"
+    )
+
+
+def test_plan_refuses_an_empty_grid() -> None:
+    with pytest.raises(ConfigError, match="gives critic_lr no values"):
+        plan(["Pendulum-v1"], [0], grid={"critic_lr": []})
