@@ -1,4 +1,4 @@
-"""Envs for the sweep tests, importable by Ray workers as ``sweep_envs:NanPoint-v0`` (tests/ on PYTHONPATH)."""
+"""Envs for the sweep tests, for Ray workers as ``sweep_envs:NanPoint-v0`` (tests/ on PYTHONPATH)."""
 
 from __future__ import annotations
 

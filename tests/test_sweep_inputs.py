@@ -1,4 +1,4 @@
-"""td3 sweep's input checks: every bad input is one line, before anything runs or is created (no Ray needed)."""
+"""td3 sweep's input checks: each bad input is one line, before anything runs or is made (no Ray needed)."""
 
 from __future__ import annotations
 
