@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gymnasium as gym
+import numpy as np
 
 if "NanPoint-v0" not in gym.registry:
     # A 2-D point whose observation turns NaN at its 300th step: a trial that fails for a reason of its own.
@@ -11,3 +12,26 @@ if "NanPoint-v0" not in gym.registry:
         entry_point="toy_envs:RecordingEnv",
         kwargs={"low": (-1.0, -1.0), "high": (1.0, 1.0), "nan_at": 300},
     )
+
+
+class FlatEnv(gym.Env):
+    """One step of reward ``reward`` after another, 20 to an episode: every return is 20 * reward."""
+
+    def __init__(self, reward: float = 0.0):
+        self.observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.reward, self.t = reward, 0
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        return np.zeros(1, np.float32), self.reward, False, self.t >= 20, {}
+
+
+for _name, _reward in (("Flat-v0", 0.0), ("Sunk-v0", -1.0)):
+    if _name not in gym.registry:
+        gym.register(_name, entry_point=FlatEnv, kwargs={"reward": _reward})

@@ -236,7 +236,7 @@ def test_grid_sweep_trials_run_in_fresh_pinned_processes(grid_sweep) -> None:
     assert all(len(p) == 1 for p in pids.values())
     assert len(set().union(*pids.values())) == 4  # never a reused worker: JAX starts after the pinning
     steps = {d: [r["step"] for r in rs] for d, rs in results.items()}
-    assert all(s == list(range(250, STEPS + 1, 250)) for s in steps.values())  # every evaluation reported
+    assert all(s == list(range(0, STEPS + 1, 250)) for s in steps.values())  # every evaluation reported
     cores = {r["cores"] for rs in results.values() for r in rs}
     if len(os.sched_getaffinity(0)) >= 2:
         assert all(c.isdigit() for c in cores) and len(cores) >= 2, cores  # one core each, two in use
@@ -379,3 +379,26 @@ def test_cluster_by_address_and_a_trial_that_fails_on_its_own(
     assert rows[("Pendulum-v1", SETTING)]["seeds_done"] == "1"
     kill_ray(ray_tmp)
     assert not ray_pids(ray_tmp)
+
+
+def test_asha_stops_the_trailing_trial_and_the_summary_says_so(ray_tmp: str, tmp_path: Path) -> None:
+    # Two toy envs whose every return is fixed (0 and -20), run one after the other: at ASHA's first rung
+    # the second trails the first, so ASHA stops it.
+    out = tmp_path / "sweep"
+    args = ["sweep_envs:Flat-v0", "sweep_envs:Sunk-v0", "--seeds", "0", *SET_ARGS, "--steps", str(STEPS)]
+    args += ["--scheduler", "asha", "--out", str(out), "--cpus", "1"]
+    driver = td3_sweep(args, env_for(ray_tmp))
+    assert driver.wait(timeout=300) == 0
+    rows = summary_rows(out)
+    flat, sunk = rows[("sweep_envs:Flat-v0", "fujimoto")], rows[("sweep_envs:Sunk-v0", "fujimoto")]
+    assert (flat["seeds_done"], flat["stopped_early"], float(flat["final_mean"])) == ("1", "0", 0.0)
+    assert (sunk["seeds_done"], sunk["stopped_early"], sunk["failed"], sunk["final_mean"]) == (
+        "0",
+        "1",
+        "0",
+        "",
+    )
+    sunk_dir = out / "sweep_envs_Sunk-v0" / "fujimoto" / "s0"
+    status = json.loads((sunk_dir / "status.json").read_text())
+    assert status["status"] == "interrupted" and "stopped early" in status["message"]
+    assert status["step"] < STEPS and [float(r["return_mean"]) for r in eval_rows(sunk_dir)][-1] == -20.0

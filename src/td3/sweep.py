@@ -27,6 +27,7 @@ import itertools
 import json
 import math
 import os
+import re
 import shutil
 import sys
 import tempfile
@@ -290,7 +291,7 @@ class _Reporter:
 
     def _checkpoint_follows(self, step: int) -> bool:
         every = self.config.checkpoint_every
-        return step == self.steps or bool(every and step % every == 0)
+        return step == self.steps or bool(step and every and step % every == 0)
 
     def on_evaluation(self, step: int, returns: np.ndarray) -> None:
         self.last = {"step": step, "return_mean": float(returns.mean()), "return_std": float(returns.std())}
@@ -348,6 +349,11 @@ def _trial_main(config: dict[str, Any]) -> None:
                 hooks=hooks,
             )
         reporter.flush()
+    except SystemExit:
+        # Tune stops a trial by sys.exit(0) inside tune.report (ASHA; the scheduler's max_t): the loop
+        # took that for a failure. Say what happened instead, then let Tune have its exit.
+        _stopped_by_tune(run_dir, steps)
+        raise
     except TD3Error as err:
         # The trial's own failure (NaN in the env, an env this node cannot make): record it, do not retry.
         message = str(err).splitlines()[0] if str(err) else type(err).__name__
@@ -362,6 +368,21 @@ def _trial_main(config: dict[str, Any]) -> None:
                 f"{type(err).__name__}: {message}",
             )
         print(f"td3 sweep: trial {spec['dir']} failed: {message}", file=sys.stderr, flush=True)
+
+
+def _stopped_by_tune(run_dir: Path, steps: int) -> None:
+    from td3 import checkpoint
+    from td3.rundir import set_status
+
+    status = _read_status(run_dir)
+    if not (run_dir / "config.json").is_file() or status.get("status") == "complete":
+        return
+    folder = checkpoint.latest(run_dir / "checkpoints")
+    if folder is not None and folder.name == f"step_{steps:09d}":
+        set_status(run_dir, "complete", steps)  # stopped at its very end, with everything written
+    else:
+        step = int(status.get("step", 0))
+        set_status(run_dir, "interrupted", step, f"stopped early by the sweep's scheduler at step {step}")
 
 
 def _trial_dirname(trial: Any) -> str:
@@ -397,6 +418,8 @@ def _start_ray(address: str | None, cpus: int | None, cpus_per_trial: int, quiet
     from td3.parallel import SINGLE_THREAD_XLA
 
     os.environ["RAY_CHDIR_TO_TRIAL_DIR"] = "0"  # Tune passes it on to the trials: they keep the cwd
+    # Tune warns when checkpoints come often; a td3 checkpoint hands Tune only a small pointer file.
+    os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")
     env_vars = {"XLA_PYTHON_CLIENT_PREALLOCATE": "false", "RAY_CHDIR_TO_TRIAL_DIR": "0"}
     xla = os.environ.get("XLA_FLAGS", "")
     if cpus_per_trial == 1:
@@ -471,29 +494,21 @@ def _write_json(path: Path, data: Any) -> None:
     os.replace(tmp, path)
 
 
-def _record_outcomes(out: Path, results: Any, steps: int) -> None:
-    """What Tune knows and the run directories do not: errors after the last retry, early stops."""
-    from td3.rundir import set_status
-
+def _record_outcomes(out: Path, results: Any) -> None:
+    """What only Tune knows: the trials that errored after their last retry, and why (one line each)."""
     outcomes: dict[str, dict[str, str]] = {}
     for result in results:
-        config = result.config or {}
-        d = config.get("trial", {}).get("dir")
-        if d is None:
-            continue
-        status = _read_status(out / d)
-        if result.error is not None:
-            text = str(result.error).strip().splitlines()
-            outcomes[d] = {
-                "outcome": "error",
-                "reason": f"{type(result.error).__name__}: {text[-1] if text else ''}",
-            }
-        elif status.get("status") not in ("complete", "failed"):
-            step = int((result.metrics or {}).get("step", status.get("step", 0)))
-            outcomes[d] = {"outcome": "stopped early", "reason": f"stopped by the scheduler at step {step}"}
-            if (out / d / "config.json").is_file():
-                set_status(out / d, "interrupted", step, "stopped early by the sweep's scheduler")
+        d = (result.config or {}).get("trial", {}).get("dir")
+        if d is not None and result.error is not None:
+            outcomes[d] = {"outcome": "error", "reason": _error_line(result.error)}
     _write_json(out / OUTCOMES_FILE, outcomes)
+
+
+def _error_line(error: BaseException) -> str:
+    """A Ray error in one line: the raised exception's own line where the text has one, else its first."""
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    raised = [line for line in lines if re.match(r"^[A-Za-z_.]+(Error|Exception): ", line)]
+    return f"{type(error).__name__}: {(raised or lines or [''])[-1 if raised else 0]}"
 
 
 def _run(
@@ -506,7 +521,7 @@ def _run(
     try:
         tuner = _tuner(out, spec, restore, quiet)
         results = tuner.fit()
-        _record_outcomes(out, results, int(spec["steps"]))
+        _record_outcomes(out, results)
     finally:
         ray.shutdown()
     summary = summarize(out)
@@ -711,7 +726,7 @@ def summarize(out: str | Path) -> Summary:
                 failures.append(f"s{t['seed']}: {status.get('message', 'failed')}")
             elif outcome.get("outcome") == "error":
                 failures.append(f"s{t['seed']}: {outcome.get('reason', 'error')}")
-            elif outcome.get("outcome") == "stopped early":
+            elif status.get("status") == "interrupted" and "stopped early" in status.get("message", ""):
                 stopped += 1
         finals = [float(r.returns[-1]) for r in done]
         mean, low, high = stats.t_interval(finals)
