@@ -100,3 +100,13 @@ def test_grid_and_samples_plan() -> None:
 def test_plan_refuses_an_empty_grid() -> None:
     with pytest.raises(ConfigError, match="gives critic_lr no values"):
         plan(["Pendulum-v1"], [0], grid={"critic_lr": []})
+
+
+def test_import_td3_does_not_import_ray() -> None:
+    import subprocess
+
+    code = "import sys, td3; assert callable(td3.sweep); print('ray' in sys.modules)"
+    assert (
+        subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+        == "False\n"
+    )

@@ -13,6 +13,10 @@ from td3.errors import (
 from td3.loop import Hooks, TrainResult, resume, train
 from td3.policy import Policy, load
 
+# td3.sweep, the function (Ray is imported only when it runs); its module's other names import as
+# ``from td3.sweep import summarize``.
+from td3.sweep import Summary, resume_sweep, summarize, sweep
+
 __version__ = "0.1.0"
 
 __all__ = [
@@ -25,11 +29,15 @@ __all__ = [
     "Policy",
     "RenderError",
     "RunDirError",
+    "Summary",
     "TD3Config",
     "TD3Error",
     "TrainResult",
     "load",
     "preset",
     "resume",
+    "resume_sweep",
+    "summarize",
+    "sweep",
     "train",
 ]

@@ -688,6 +688,9 @@ class Summary:
         for r in self.rows:
             if r["failures"]:
                 text.append(f"{r['env']} {r['setting']}: {r['failures']}")
+        left = sum(r["seeds"] - r["seeds_done"] - r["failed"] - r["stopped_early"] for r in self.rows)
+        if left:
+            text.append(f"{left} trial(s) not finished: td3 sweep --resume DIR continues them")
         return "\n".join(text)
 
 
