@@ -368,6 +368,16 @@ def _trial_main(config: dict[str, Any]) -> None:
                 f"{type(err).__name__}: {message}",
             )
         print(f"td3 sweep: trial {spec['dir']} failed: {message}", file=sys.stderr, flush=True)
+    except Exception as err:
+        # Anything else (out of memory, a lost file system) may pass: Tune retries the trial from its
+        # checkpoint (max_failures), so the run is not left marked failed by the loop.
+        if (run_dir / "config.json").is_file():
+            from td3.rundir import set_status
+
+            step = int(_read_status(run_dir).get("step", 0))
+            first = str(err).splitlines()[0] if str(err) else ""
+            set_status(run_dir, "interrupted", step, f"to be retried after {type(err).__name__}: {first}")
+        raise
 
 
 def _stopped_by_tune(run_dir: Path, steps: int) -> None:
