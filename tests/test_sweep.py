@@ -265,19 +265,13 @@ def wait_for(predicate, timeout: float, what: str, proc: subprocess.Popen | None
         time.sleep(0.05)
 
 
-def holder_of(path: Path) -> int | None:
-    """The process that has ``path`` open (the trial's worker keeps eval.csv open while it trains)."""
-    target = str(path.resolve())
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit() or int(d.name) == os.getpid():
-            continue
-        try:
-            for fd in (d / "fd").iterdir():
-                if os.readlink(fd) == target:
-                    return int(d.name)
-        except OSError:
-            continue
-    return None
+def reported_pid(out: Path) -> int | None:
+    try:
+        results = tune_results(out)
+    except (OSError, ValueError):
+        return None
+    pids = [r["pid"] for rs in results.values() for r in rs]
+    return pids[-1] if pids else None
 
 
 def status_of(run_dir: Path) -> str:
@@ -295,7 +289,8 @@ def test_killed_worker_restarts_from_its_checkpoint(grid_sweep, ray_tmp: str, tm
     driver = td3_sweep([*args, "--out", str(out), "--cpus", "1"], env_for(ray_tmp))
     try:
         wait_for(lambda: (run_dir / "checkpoints" / "latest").exists(), 240, "the first checkpoint", driver)
-        worker = holder_of(run_dir / "eval.csv")
+        wait_for(lambda: reported_pid(out) is not None, 60, "Tune's first result", driver)
+        worker = reported_pid(out)  # the trial reports its process id with every result
         assert worker is not None and status_of(run_dir) == "running"
         os.kill(worker, signal.SIGKILL)
         assert driver.wait(timeout=240) == 0
