@@ -178,7 +178,10 @@ def sweep(
     ] = None,
     grid: Annotated[
         list[str] | None,
-        typer.Option(help="a field's values, field=v1,v2 (repeatable; the settings are their product)"),
+        typer.Option(
+            help="a field's values, field=v1,v2 (repeatable; the settings are their product; "
+            "layer sizes as 64x64,256x256)"
+        ),
     ] = None,
     sample: Annotated[
         list[str] | None,

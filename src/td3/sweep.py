@@ -451,6 +451,8 @@ def _start_ray(address: str | None, cpus: int | None, cpus_per_trial: int, quiet
 
 def _tuner(out: Path, spec: dict[str, Any], restore: bool, quiet: bool) -> Any:
     tune = _import_tune()
+    if quiet:
+        os.environ["RAY_AIR_NEW_OUTPUT"] = "0"  # Tune's older reporter, silent at verbose=0
     trainable = tune.with_resources(
         _trial_main, {"cpu": spec["cpus_per_trial"], "gpu": spec["gpus_per_trial"]}
     )
