@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import importlib
 import json
 import os
 import signal
@@ -404,11 +405,7 @@ def test_a_trial_whose_env_cannot_be_made_on_its_node_fails_with_its_reason(
 ) -> None:
     # The trainable itself, called in this process (no Ray): the env id is checked on the driver, so a
     # node without the env is the case left; make_env fails before any report to Tune.
-    module = (
-        sys.modules["td3.sweep"]
-        if "td3.sweep" in sys.modules
-        else __import__("importlib").import_module("td3.sweep")
-    )
+    module = importlib.import_module("td3.sweep")  # the module; td3.sweep is the function
     monkeypatch.setattr(module, "_claim_cores", lambda n: [])  # leave this process's affinity alone
     trial = {
         "env": "NoSuchEnv-v9",
