@@ -99,6 +99,7 @@ def ray_tmp() -> Iterator[str]:
 def env_for(ray_tmpdir: str) -> dict[str, str]:
     env = dict(os.environ)
     env["RAY_TMPDIR"] = ray_tmpdir
+    env["RAY_USAGE_STATS_ENABLED"] = "0"  # tests send nothing anywhere
     env["PYTHONPATH"] = os.pathsep.join([str(TESTS), *filter(None, [env.get("PYTHONPATH")])])
     env.pop("RAY_ADDRESS", None)
     return env
@@ -173,7 +174,9 @@ def grid_sweep(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path,
 
     out = tmp_path_factory.mktemp("grid") / "sweep"
     tag = tempfile.mkdtemp(prefix="td3ray", dir="/tmp")
-    saved = {k: os.environ.get(k) for k in ("RAY_TMPDIR", "PYTHONPATH", "RAY_ADDRESS")}
+    saved = {
+        k: os.environ.get(k) for k in ("RAY_TMPDIR", "PYTHONPATH", "RAY_ADDRESS", "RAY_USAGE_STATS_ENABLED")
+    }
     os.environ.update(env_for(tag))
     os.environ.pop("RAY_ADDRESS", None)
     try:
