@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -110,3 +111,32 @@ def test_import_td3_does_not_import_ray() -> None:
         subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
         == "False\n"
     )
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="core pinning is Linux-only")
+def test_trials_take_free_cores_wait_for_one_and_never_go_unpinned(tmp_path: Path) -> None:
+    import subprocess
+
+    code = (
+        "import os, sys, time; from td3.sweep import _claim_cores; "
+        "got = _claim_cores(1, wait_s=float(sys.argv[1])); "
+        "print(','.join(map(str, got)), sorted(os.sched_getaffinity(0)) == got, flush=True); "
+        "time.sleep(float(sys.argv[2]))"
+    )
+    env = {**os.environ, "TMPDIR": str(tmp_path)}  # a private lock folder
+
+    def start(wait: float, hold: float) -> subprocess.Popen:
+        return subprocess.Popen(
+            [sys.executable, "-c", code, str(wait), str(hold)], env=env, stdout=subprocess.PIPE, text=True
+        )
+
+    cores = sorted(os.sched_getaffinity(0))
+    holders = [start(0, 6) for _ in cores]  # one trial per core
+    held = sorted(int(p.stdout.readline().split()[0]) for p in holders)
+    assert held == cores
+    late = start(0.5, 0).communicate(timeout=60)[0].split()  # no core frees up: shares one, still pinned
+    assert int(late[0]) in cores and late[1] == "True"
+    waiting = start(30, 0)  # a slot frees up when a holder exits: the waiting trial takes it
+    for p in holders:
+        p.wait(timeout=60)
+    assert waiting.communicate(timeout=60)[0].split()[1] == "True"

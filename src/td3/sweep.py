@@ -237,33 +237,52 @@ def plan(
 _HELD_LOCKS: list[Any] = []  # the core lock this worker holds; the kernel drops it when the process dies
 
 
-def _claim_cores(n: int) -> list[int]:
+CORE_WAIT_S = 30.0  # how long a trial waits for the cores of a trial that just ended (its process exiting)
+
+
+def _claim_cores(n: int, wait_s: float = CORE_WAIT_S) -> list[int]:
     """Pin this whole process (every thread) to ``n`` cores no other td3 trial on this node holds.
 
     Ray hands out CPUs as a count, not as cores, and sets no affinity; XLA ignores OMP_NUM_THREADS. So
     each trial takes the first free slot of n cores, held by an flock for the life of its process (a
-    killed worker frees it), and pins itself before JAX starts its thread pools. No free slot (more
-    trials than cores): no pinning.
+    killed worker frees it), and pins itself before JAX starts its thread pools. A trial that starts
+    while the previous one's process is still exiting waits for its slot. If none frees up (more
+    trials than cores), it still pins to n cores, shared: XLA's CPU code depends on how many cores
+    it sees, and a trial must compute the same numbers wherever it runs (measured: one unpinned trial
+    of 8 gave other returns from step 5000 on).
     """
     if not hasattr(os, "sched_setaffinity"):
         return []
+    import time
+
     cores = sorted(os.sched_getaffinity(0))
+    n = min(n, len(cores))
+    slots = [cores[k * n : (k + 1) * n] for k in range(len(cores) // n)]
     lock_dir = Path(tempfile.gettempdir()) / f"td3-cores-{os.getuid()}"
     lock_dir.mkdir(exist_ok=True)
-    for k in range(len(cores) // n):
-        chosen = cores[k * n : (k + 1) * n]
-        f = open(lock_dir / f"cores-{'-'.join(map(str, chosen))}.lock", "w")  # noqa: SIM115 - held
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            f.close()
-            continue
-        _HELD_LOCKS.append(f)
-        for tid in os.listdir("/proc/self/task") if os.path.isdir("/proc/self/task") else [0]:
-            with contextlib.suppress(OSError):
-                os.sched_setaffinity(int(tid), chosen)
-        return chosen
-    return []
+    deadline = time.monotonic() + wait_s
+    chosen = None
+    while chosen is None:
+        for slot in slots:
+            f = open(lock_dir / f"cores-{'-'.join(map(str, slot))}.lock", "w")  # noqa: SIM115 - held
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                f.close()
+                continue
+            _HELD_LOCKS.append(f)
+            chosen = slot
+            break
+        if chosen is None:
+            if time.monotonic() > deadline:
+                chosen = slots[os.getpid() % len(slots)]  # shared with another trial, but n cores
+                break
+            time.sleep(0.2)
+    tasks = os.listdir("/proc/self/task") if os.path.isdir("/proc/self/task") else ["0"]
+    for tid in tasks:
+        with contextlib.suppress(OSError):
+            os.sched_setaffinity(int(tid), chosen)
+    return chosen
 
 
 def _read_status(run_dir: Path) -> dict[str, Any]:
