@@ -12,6 +12,7 @@ import hashlib
 import importlib
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -94,6 +95,7 @@ def ray_tmp() -> Iterator[str]:
         yield tag
     finally:
         kill_ray(tag)
+        shutil.rmtree(tag, ignore_errors=True)
 
 
 def env_for(ray_tmpdir: str) -> dict[str, str]:
@@ -199,6 +201,7 @@ def grid_sweep(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path,
             else:
                 os.environ[k] = v
         kill_ray(tag)
+        shutil.rmtree(tag, ignore_errors=True)
 
 
 def test_grid_sweep_summary_equals_the_eval_files(grid_sweep) -> None:
