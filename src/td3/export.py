@@ -24,8 +24,8 @@ light. The module is callable: ``td3.export(DIR, path)`` is ``td3.export.export(
 from __future__ import annotations
 
 import hashlib
+import io
 import json
-import os
 import sys
 import types
 from dataclasses import dataclass, field
@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from td3.errors import CheckpointError, ExportError
+from td3.errors import CheckpointError, ExportError, write_error
 
 FORMATS = ("onnx", "npz")
 POLICY_FORMAT = "td3-policy/1"
@@ -207,20 +207,18 @@ def _is_zip(path: Path) -> bool:
 
 
 def _write_atomic(path: Path, data: bytes | None = None, arrays: dict[str, np.ndarray] | None = None) -> None:
-    """Write to a temp file beside ``path``, fsync, rename: a kill never leaves a partial export."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    """The model bytes or the npz of ``arrays``, written atomically: a kill never leaves a partial export."""
+    from td3.rundir import write_atomic
+
+    if arrays is not None:
+        buffer = io.BytesIO()
+        np.savez(buffer, **arrays)
+        data = buffer.getvalue()
     try:
-        with open(tmp, "wb") as f:
-            if arrays is not None:
-                np.savez(f, **arrays)
-            else:
-                f.write(data or b"")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise write_error(err, path.parent) from None
+    write_atomic(path, data or b"")
 
 
 def export(

@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from td3 import rundir
 from td3.errors import write_error
 
 EVAL_COLUMNS = ("step", "return_mean", "return_std", "return_min", "return_max", "episodes", "wall_s")
@@ -66,17 +67,9 @@ def truncate_csv(path: Path, max_step: int) -> None:
     if not rows:
         return
     kept = [rows[0]] + [r for r in rows[1:] if r and int(r[0]) <= max_step]
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    try:
-        with open(tmp, "w", newline="") as f:
-            csv.writer(f).writerows(kept)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except OSError as err:
-        with contextlib.suppress(OSError):
-            tmp.unlink(missing_ok=True)
-        raise write_error(err, path) from None
+    text = io.StringIO()
+    csv.writer(text).writerows(kept)
+    rundir.write_atomic(path, text.getvalue())
 
 
 def read_csv(path: Path) -> list[dict[str, str]]:

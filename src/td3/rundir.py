@@ -32,16 +32,16 @@ def default_run_dir(env_name: str, preset: str, seed: int, root: Path = Path("ru
     return root / f"{safe}__{preset}__s{seed}__{stamp}"
 
 
-def write_json_atomic(path: Path, data: Any) -> None:
-    """Replace ``path`` with ``data`` as JSON (temp file, fsync, rename); WriteError if it cannot be written.
+def write_atomic(path: Path, data: bytes | str) -> None:
+    """Replace ``path`` with ``data`` (temp file beside it, fsync, rename); WriteError if that fails.
 
-    A failed write leaves the old file as it was and no temp file behind.
+    A reader sees the old file or the new one, never a part; a failed write leaves the old file as it
+    was and no temp file behind. Every small file td3 rewrites goes through here.
     """
-    tmp = path.with_name(path.name + ".tmp")
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     try:
-        with open(tmp, "w") as f:
-            json.dump(data, f, indent=2)
-            f.write("\n")
+        with open(tmp, "wb") as f:
+            f.write(data.encode() if isinstance(data, str) else data)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -49,6 +49,11 @@ def write_json_atomic(path: Path, data: Any) -> None:
         with contextlib.suppress(OSError):
             tmp.unlink(missing_ok=True)
         raise write_error(err, path) from None
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    """``write_atomic`` of ``data`` as indented JSON."""
+    write_atomic(path, json.dumps(data, indent=2) + "\n")
 
 
 def versions() -> dict[str, str]:

@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import fcntl
+import io
 import itertools
 import json
 import math
@@ -38,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from td3 import stats
+from td3 import rundir, stats
 from td3.config import TD3Config, parse_overrides, preset
 from td3.errors import ConfigError, RunDirError, TD3Error
 
@@ -519,12 +520,6 @@ def _tuner(out: Path, spec: dict[str, Any], restore: bool, quiet: bool) -> Any:
     )
 
 
-def _write_json(path: Path, data: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1) + "\n")
-    os.replace(tmp, path)
-
-
 def _record_outcomes(out: Path, results: Any) -> None:
     """What only Tune knows: the trials that errored after their last retry, and why (one line each)."""
     outcomes: dict[str, dict[str, str]] = {}
@@ -532,7 +527,7 @@ def _record_outcomes(out: Path, results: Any) -> None:
         d = (result.config or {}).get("trial", {}).get("dir")
         if d is not None and result.error is not None:
             outcomes[d] = {"outcome": "error", "reason": _error_line(result.error)}
-    _write_json(out / OUTCOMES_FILE, outcomes)
+    rundir.write_json_atomic(out / OUTCOMES_FILE, outcomes)
 
 
 def _error_line(error: BaseException) -> str:
@@ -641,7 +636,7 @@ def sweep(
         ],
     }
     out.mkdir(parents=True, exist_ok=True)
-    _write_json(out / SPEC_FILE, spec)
+    rundir.write_json_atomic(out / SPEC_FILE, spec)
     return _run(out, spec, restore=False, address=address, cpus=cpus, quiet=quiet)
 
 
@@ -784,13 +779,12 @@ def summarize(out: str | Path) -> Summary:
             }
         )
     summary = Summary(rows)
-    tmp = out / (SUMMARY_FILE + ".tmp")
-    with open(tmp, "w", newline="") as f:
-        writer = csv.DictWriter(f, SUMMARY_COLUMNS)
-        writer.writeheader()
-        for r in rows:
-            writer.writerow({k: ("" if isinstance(v, float) and math.isnan(v) else v) for k, v in r.items()})
-    os.replace(tmp, out / SUMMARY_FILE)
+    text = io.StringIO()
+    writer = csv.DictWriter(text, SUMMARY_COLUMNS)
+    writer.writeheader()
+    for r in rows:
+        writer.writerow({k: ("" if isinstance(v, float) and math.isnan(v) else v) for k, v in r.items()})
+    rundir.write_atomic(out / SUMMARY_FILE, text.getvalue())
     return summary
 
 
