@@ -57,6 +57,12 @@ class TD3Config:
         "with update_every > 1: collect the next round's steps while this round's updates run, "
         "exploring with the actor one round older",
     )
+    num_envs: int = _f(
+        1, "envs stepped in parallel by the vectorized loop (playground:TASK); the classic loop takes 1"
+    )
+    updates_per_step: int = _f(
+        1, "vectorized loop: updates after each step of all num_envs envs (FastTD3 uses 2)"
+    )
 
     def __post_init__(self) -> None:
         _check_types(self)
@@ -153,6 +159,13 @@ def _check_ranges(c: TD3Config) -> None:
         c.update_every > 1 or not c.overlap_updates,
         "overlap_updates needs rounds of updates to overlap: set update_every > 1 too (e.g. 10)",
     )
+    need(c.num_envs >= 1, f"num_envs must be >= 1, got {c.num_envs}")
+    need(
+        c.num_envs <= c.buffer_size,
+        f"num_envs ({c.num_envs}) must be <= buffer_size ({c.buffer_size}): one step of all envs fills "
+        "num_envs rows; raise buffer_size",
+    )
+    need(c.updates_per_step >= 1, f"updates_per_step must be >= 1, got {c.updates_per_step}")
 
 
 # The paper uses 1,000 random steps on these three small tasks (Fujimoto et al. 2018, appendix).

@@ -1,0 +1,423 @@
+"""The vectorized loop: N JAX-native envs, the replay buffer and TD3's update compiled into one program.
+
+One *iteration* steps all ``num_envs`` envs once (uniform actions for the first ``start_steps`` env
+steps, then pi(s) plus Gaussian exploration noise), writes the N transitions to the device buffer,
+and runs ``updates_per_step`` calls of the same ``TD3.update`` the classic loop runs, each on its own
+uniformly sampled mini-batch. A *chunk* is many iterations inside one ``jax.lax.scan``; between
+chunks the host only evaluates, logs and checkpoints. Every random draw comes from the JAX key in
+the carried state, so a run is a pure function of its seed.
+
+Resume is exact: a checkpoint holds the whole carried state (TrainState, device buffer, env states,
+keys, counters). Chunks end at fixed multiples of ``chunk_steps``, so a resumed run runs the same
+compiled chunks on the same bits as an uninterrupted one.
+
+Departures from the classic loop, by design: the step count advances by N per iteration (``steps``
+is rounded up to a multiple of N); updates start once more than ``start_steps`` env steps are done,
+as there, but K = ``updates_per_step`` of them follow each step of all N envs (FastTD3's schedule).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from td3 import checkpoint, rundir
+from td3.config import TD3Config, preset
+from td3.device_replay import DeviceReplay
+from td3.errors import CheckpointError, ConfigError, EnvError, NonFiniteError
+from td3.jax_envs import AutoReset, VecState, make_jax_env
+from td3.logs import Progress, RunLogger
+from td3.loop import EVAL_SEED_OFFSET, Hooks, TrainResult, _StopFlag
+from td3.memory import check_buffer
+from td3.policy import train_state_from
+from td3.replay import ReplayBuffer
+from td3.update import TD3, TrainState
+
+LOOP = "vector"  # config.json's "loop" for runs of this module
+
+
+class Carry(struct.PyTreeNode):
+    """Everything one iteration reads and writes; a checkpoint saves all of it."""
+
+    train: TrainState
+    replay: DeviceReplay
+    env: VecState
+    key: jax.Array  # exploration, env resets and mini-batch indices (TrainState has its own)
+    t: jax.Array  # int32: env steps done, over all envs
+    ep_return: jax.Array  # float32 [N]: return of each env's episode in progress
+    ep_length: jax.Array  # int32 [N]
+
+
+class StepLog(NamedTuple):
+    """What one iteration reports to the host (stacked over a chunk's iterations)."""
+
+    done: jax.Array  # bool [N]: the env's episode ended at this step
+    ep_return: jax.Array  # float32 [N]: its return, where done
+    ep_length: jax.Array  # int32 [N]
+    metrics: dict[str, jax.Array]  # the update's, averaged over this step's updates; NaN before learning
+    finite: jax.Array  # bool: every observation and reward of this step is finite
+
+
+class Vector:
+    """The pure pieces of the loop for one agent, one vector of envs and one config.
+
+    Compared by identity: it is the static argument of the jitted ``chunk`` and ``evaluate``.
+    """
+
+    def __init__(self, agent: TD3, envs: AutoReset, eval_episodes: int) -> None:
+        if envs.obs_dim != agent.obs_dim or envs.act_dim != agent.act_dim:
+            raise EnvError(
+                f"the env has obs {envs.obs_dim} / action {envs.act_dim}, the agent "
+                f"{agent.obs_dim} / {agent.act_dim}"
+            )
+        self.agent, self.envs, self.eval_episodes = agent, envs, eval_episodes
+
+    @property
+    def config(self) -> TD3Config:
+        return self.agent.config
+
+    def init(self, seed: int) -> Carry:
+        """The state before the first step: networks as the classic loop makes them (steps 2-3), an empty
+        buffer (step 1), every env reset."""
+        c, envs = self.config, self.envs
+        key = jax.random.PRNGKey(seed)
+        train = self.agent.init(key)  # the classic loop's networks for the same seed
+        env_key, key = jax.random.split(jax.random.fold_in(key, 1))
+        n = envs.num_envs
+        return Carry(
+            train=train,
+            replay=DeviceReplay.create(c.buffer_size, self.agent.obs_dim, self.agent.act_dim),
+            env=envs.reset(env_key),
+            key=key,
+            t=jnp.zeros((), jnp.int32),
+            ep_return=jnp.zeros(n, jnp.float32),
+            ep_length=jnp.zeros(n, jnp.int32),
+        )
+
+    def _updates(self, train: TrainState, replay: DeviceReplay, key: jax.Array) -> tuple[TrainState, Any]:
+        """updates_per_step calls of TD3.update (steps 4-15), each on its own mini-batch."""
+
+        def one(state: TrainState, k: jax.Array) -> tuple[TrainState, dict[str, jax.Array]]:
+            return self.agent.update(state, replay.sample(k, self.config.batch_size))  # step 4, then 5-15
+
+        train, metrics = jax.lax.scan(one, train, jax.random.split(key, self.config.updates_per_step))
+        return train, jax.tree.map(jnp.nanmean, metrics)  # actor_loss is NaN on delayed updates
+
+    def iteration(self, carry: Carry, _: Any = None) -> tuple[Carry, StepLog]:
+        """One step of all envs, its N transitions stored, then updates_per_step updates."""
+        c, n, act_dim = self.config, self.envs.num_envs, self.agent.act_dim
+        key, act_key, env_key, update_key = jax.random.split(carry.key, 4)
+        obs = carry.env.obs
+
+        def explore(_: None) -> jax.Array:
+            mean = self.agent.act(carry.train.actor, obs)
+            noise = c.expl_noise * jax.random.normal(act_key, mean.shape)  # one draw per env and dim
+            return jnp.clip(mean + noise, -1.0, 1.0)
+
+        def uniform(_: None) -> jax.Array:
+            return jax.random.uniform(act_key, (n, act_dim), jnp.float32, -1.0, 1.0)
+
+        action = jax.lax.cond(carry.t < c.start_steps, uniform, explore, None)
+        env, transition, done = self.envs.step(carry.env, action, env_key)
+        replay = carry.replay.add(transition)  # step 1
+        t = carry.t + n
+        ep_return = carry.ep_return + transition.reward
+        ep_length = carry.ep_length + 1
+
+        learning = (t > c.start_steps) & (replay.size >= c.batch_size)
+        shapes = jax.eval_shape(self._updates, carry.train, replay, update_key)[1]
+
+        def hold(train: TrainState, *_: Any) -> tuple[TrainState, Any]:
+            return train, jax.tree.map(lambda s: jnp.full(s.shape, jnp.nan, s.dtype), shapes)
+
+        train, metrics = jax.lax.cond(learning, self._updates, hold, carry.train, replay, update_key)
+        finite = jnp.all(jnp.isfinite(transition.next_obs)) & jnp.all(jnp.isfinite(transition.reward))
+        log = StepLog(done, ep_return, ep_length, metrics, finite)
+        carry = Carry(
+            train=train,
+            replay=replay,
+            env=env,
+            key=key,
+            t=t,
+            ep_return=jnp.where(done, 0.0, ep_return),
+            ep_length=jnp.where(done, 0, ep_length),
+        )
+        return carry, log
+
+    def chunk(self, carry: Carry, iterations: int) -> tuple[Carry, StepLog]:
+        """``iterations`` iterations in one lax.scan."""
+        return jax.lax.scan(self.iteration, carry, None, length=iterations)
+
+    def evaluate(self, actor: Any, key: jax.Array) -> jax.Array:
+        """Returns of eval_episodes deterministic episodes (pi(s), no noise), each at most episode_length
+        steps, on fresh envs reset from ``key``."""
+        env, length = self.envs.env, self.envs.episode_length
+        state = jax.vmap(env.reset)(jax.random.split(key, self.eval_episodes))
+
+        def step(c: tuple[Any, jax.Array, jax.Array], _: Any) -> tuple[Any, None]:
+            state, ret, alive = c
+            nxt = jax.vmap(env.step)(state, self.agent.act(actor, state.obs.astype(jnp.float32)))
+            ret = ret + jnp.where(alive, nxt.reward.astype(jnp.float32), 0.0)
+            return (nxt, ret, alive & (nxt.done.astype(jnp.float32) <= 0.5)), None
+
+        ret0 = jnp.zeros(self.eval_episodes, jnp.float32)
+        alive0 = jnp.ones(self.eval_episodes, bool)
+        (_, ret, _), _ = jax.lax.scan(step, (state, ret0, alive0), None, length=length)
+        return ret
+
+
+# Jitted once per Vector (a static argument, hashed by identity) and chunk length.
+_chunk = jax.jit(Vector.chunk, static_argnums=(0, 2), donate_argnums=1)
+_evaluate = jax.jit(Vector.evaluate, static_argnums=0)
+
+
+def chunk_steps(config: TD3Config) -> int:
+    """Env steps per chunk: log_every rounded up to a multiple of num_envs."""
+    n = config.num_envs
+    return -(-config.log_every // n) * n
+
+
+def _check(config: TD3Config) -> None:
+    if config.update_every != 1 or config.overlap_updates:
+        raise ConfigError(
+            "the vectorized loop runs updates_per_step updates after each step of all envs; "
+            "leave update_every at 1 and overlap_updates off"
+        )
+
+
+def _resolve(env: Any, episode_length: int | None, impl: str) -> tuple[Any, int, str | None, str]:
+    """(env, episode_length, env_id, name) from a playground id or a JAX env instance."""
+    if isinstance(env, str):
+        made, length = make_jax_env(env, impl=impl)
+        return made, episode_length or length, env, env
+    if episode_length is None:
+        raise EnvError("a JAX env instance needs episode_length=N (its time limit)")
+    return env, episode_length, None, type(env).__name__
+
+
+def _spaces(envs: AutoReset) -> dict[str, Any]:
+    """config.json's spaces, in the classic loop's keys (td3.load reads them)."""
+    a = envs.act_dim
+    return {
+        "obs_dim": envs.obs_dim,
+        "act_dim": a,
+        "observation_space": f"Box(-inf, inf, ({envs.obs_dim},), float32)",
+        "action_space": f"Box(-1.0, 1.0, ({a},), float32)",
+        "action_low": [-1.0] * a,
+        "action_high": [1.0] * a,
+        "max_episode_steps": envs.episode_length,
+    }
+
+
+def train(
+    env: Any,
+    config: TD3Config | None = None,
+    *,
+    steps: int = 1_000_000,
+    seed: int = 0,
+    preset_name: str = "fujimoto",
+    out: str | Path | None = None,
+    progress: bool = True,
+    hooks: Hooks | None = None,
+    episode_length: int | None = None,
+    impl: str = "jax",
+) -> TrainResult:
+    """Train TD3 with the vectorized loop on ``env`` (``playground:TASK`` or a JAX env instance with
+    ``episode_length``) and write an ordinary td3 run directory."""
+    if not isinstance(steps, int) or isinstance(steps, bool) or steps <= 0:
+        raise ConfigError(f"steps must be a positive integer, got {steps!r}")
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
+    config = config if config is not None else preset(preset_name)
+    _check(config)
+    made, length, env_id, name = _resolve(env, episode_length, impl)
+    envs = AutoReset(made, config.num_envs, length)
+    run_dir = Path(out) if out is not None else rundir.default_run_dir(name, preset_name, seed)
+    record = {
+        "env_id": env_id,
+        "env_name": name,
+        "preset": preset_name,
+        "seed": seed,
+        "steps": steps,
+        "config": config.to_dict(),
+        "spaces": _spaces(envs),
+        "loop": LOOP,
+        "episode_length": length,
+        "impl": impl,
+    }
+    check_buffer(config.buffer_size, ReplayBuffer.row_bytes(envs.obs_dim, envs.act_dim))
+    with rundir.lock(run_dir):
+        rundir.create(run_dir, record)
+        return _Run(run_dir, record, config, envs, hooks).run(steps, None, progress)
+
+
+def resume(
+    run_dir: str | Path,
+    *,
+    steps: int | None = None,
+    env: Any = None,
+    progress: bool = True,
+    hooks: Hooks | None = None,
+) -> TrainResult:
+    """Continue a vectorized run from its latest checkpoint; exact (the same bits as never stopping)."""
+    run_dir = Path(run_dir)
+    record = rundir.read_config(run_dir)
+    if record.get("loop") != LOOP:
+        raise CheckpointError(f"{run_dir} is not a vectorized run; resume it with td3.resume")
+    config = TD3Config.from_dict(record["config"])
+    length = int(record["episode_length"])
+    if env is None:
+        if record.get("env_id") is None:
+            raise EnvError(
+                f"{run_dir} was trained on a custom JAX env; resume it from Python: resume(DIR, env=...)"
+            )
+        env, _ = make_jax_env(record["env_id"], impl=record.get("impl", "jax"))
+    envs = AutoReset(env, config.num_envs, length)
+    if _spaces(envs) != record["spaces"]:
+        raise CheckpointError(f"the env's spaces {_spaces(envs)} do not match the run's {record['spaces']}")
+    with rundir.lock(run_dir):
+        groups, meta = checkpoint.load(run_dir / "checkpoints")
+        target = steps if steps is not None else int(record["steps"])
+        if target < meta["step"]:
+            raise ConfigError(f"--steps {target} is below the checkpoint's step {meta['step']}")
+        record["steps"] = target
+        return _Run(run_dir, record, config, envs, hooks).run(target, (groups, meta), progress)
+
+
+class _Run:
+    """One vectorized training run in one directory."""
+
+    def __init__(
+        self, run_dir: Path, record: dict[str, Any], config: TD3Config, envs: AutoReset, hooks: Hooks | None
+    ) -> None:
+        self.run_dir, self.record, self.config, self.hooks = run_dir, record, config, hooks or Hooks()
+        self.seed = int(record["seed"])
+        self.agent = TD3(config, envs.obs_dim, envs.act_dim)
+        self.vector = Vector(self.agent, envs, config.eval_episodes)
+        self.eval_key = jax.random.PRNGKey(self.seed + EVAL_SEED_OFFSET)
+
+    def _save(self, carry: Carry, elapsed: float, episodes: int) -> None:
+        groups = {
+            "state": checkpoint.tree_to_arrays(carry.train),  # what td3.load reads
+            "vector": checkpoint.tree_to_arrays(carry.replace(train=None)),
+        }
+        meta = {"loop": LOOP, "elapsed_s": elapsed, "episodes_done": episodes}
+        folder = checkpoint.save(self.run_dir / "checkpoints", int(carry.t), groups, meta)
+        if self.hooks.on_checkpoint is not None:
+            self.hooks.on_checkpoint(int(carry.t), folder)
+
+    def _restore(self, groups: dict[str, dict[str, np.ndarray]], meta: dict[str, Any]) -> Carry:
+        template = self.vector.init(self.seed)
+        train = train_state_from(self.agent, groups, self.run_dir)
+        if "vector" not in groups or meta.get("loop") != LOOP:
+            raise CheckpointError(f"the checkpoint in {self.run_dir} is not a vectorized run's")
+        rest = checkpoint.arrays_to_tree(template.replace(train=None), groups["vector"], "checkpoint")
+        carry = jax.tree.map(jnp.asarray, rest).replace(train=train)
+        if int(carry.t) != int(meta["step"]):
+            raise CheckpointError(f"the checkpoint in {self.run_dir} is inconsistent (step {meta['step']})")
+        return carry
+
+    def run(self, steps: int, restored: Any, show: bool) -> TrainResult:
+        carry = self.vector.init(self.seed) if restored is None else self._restore(*restored)
+        elapsed0 = float(restored[1]["elapsed_s"]) if restored else 0.0
+        episodes = int(restored[1]["episodes_done"]) if restored else 0
+        t = int(carry.t)
+        bar = Progress(steps, t, self.record["env_name"], enabled=show)
+        stop = _StopFlag()
+        logger = None
+        try:
+            if restored is not None:
+                rundir.write_json_atomic(self.run_dir / "config.json", self.record)
+            logger = RunLogger(self.run_dir, resume_step=t if restored is not None else None)
+            bar.message(f"run directory: {self.run_dir}")
+            with stop:
+                carry, last, episodes = self._loop(carry, steps, logger, bar, stop, elapsed0, episodes)
+            logger, closing = None, logger
+            closing.close()
+            t = int(carry.t)
+            if stop.raised:
+                rundir.set_status(self.run_dir, "interrupted", t, f"stopped by {stop.raised}")
+            else:
+                rundir.set_status(self.run_dir, "complete", t)
+        except BaseException as err:
+            if logger is not None:
+                with contextlib.suppress(OSError):
+                    logger.close()
+            status = "interrupted" if isinstance(err, KeyboardInterrupt) else "failed"
+            with contextlib.suppress(OSError):
+                rundir.set_status(self.run_dir, status, t, str(err).splitlines()[0] if str(err) else status)
+            raise
+        finally:
+            bar.close()
+        low, high = (np.asarray(self.record["spaces"][k], np.float32) for k in ("action_low", "action_high"))
+        return TrainResult(self.run_dir, self.agent, carry.train, t, last, low, high, bool(stop.raised))
+
+    def _loop(
+        self,
+        carry: Carry,
+        steps: int,
+        logger: RunLogger,
+        bar: Progress,
+        stop: _StopFlag,
+        elapsed0: float,
+        episodes: int,
+    ) -> tuple[Carry, np.ndarray, int]:
+        c, n = self.config, self.config.num_envs
+        per_chunk = chunk_steps(c)
+        t0 = time.perf_counter() - elapsed0
+        t = int(carry.t)
+        last = np.zeros(0)
+
+        def evaluation(step: int) -> np.ndarray:
+            returns = np.asarray(_evaluate(self.vector, carry.train.actor, self.eval_key), np.float64)
+            logger.evaluation(step, returns, time.perf_counter() - t0)
+            bar.evaluated(step, float(returns.mean()), float(returns.std()))
+            if self.hooks.on_evaluation is not None:
+                self.hooks.on_evaluation(step, returns)
+            return returns
+
+        if t == 0:
+            last = evaluation(0)
+        while t < steps:
+            # Chunks end at multiples of chunk_steps (and at the end), whichever run they belong to.
+            end = min((t // per_chunk + 1) * per_chunk, -(-steps // n) * n)
+            tick = time.perf_counter()
+            carry, log = _chunk(self.vector, carry, (end - t) // n)
+            log = jax.device_get(log)
+            before, t = t, int(carry.t)
+            if not np.all(log.finite):
+                raise NonFiniteError(
+                    f"the environment returned a NaN or inf observation or reward between steps {before} "
+                    f"and {t}; fix the env and start again"
+                )
+            for i, j in zip(*np.nonzero(log.done), strict=True):
+                logger.episode(before + (i + 1) * n, float(log.ep_return[i, j]), int(log.ep_length[i, j]))
+                episodes += 1
+            rate = (t - before) / (time.perf_counter() - tick)
+            logger.scalars(t, {"perf/steps_per_s": rate, **_mean_metrics(log.metrics)})
+            rundir.set_status(self.run_dir, "running", t)
+            if t // c.eval_every > before // c.eval_every or t >= steps:
+                last = evaluation(t)
+            bar.advance(t)
+            crossed = c.checkpoint_every and t // c.checkpoint_every > before // c.checkpoint_every
+            if crossed or t >= steps or stop.raised:
+                self._save(carry, time.perf_counter() - t0, episodes)
+            if stop.raised:
+                break
+        return carry, last, episodes
+
+
+def _mean_metrics(metrics: dict[str, np.ndarray]) -> dict[str, float]:
+    out = {}
+    for name, values in metrics.items():
+        finite = np.asarray(values, np.float64)
+        finite = finite[np.isfinite(finite)]
+        out[f"losses/{name}"] = float(finite.mean()) if finite.size else float("nan")
+    return out
