@@ -86,11 +86,21 @@ def train(
         if resume is not None:
             if env_id is not None or set_ or out is not None or seeds is not None:
                 _usage_error("--resume continues a run as configured; drop ENV_ID, --set, --out and --seeds")
+            vector_run = _is_vector_run(resume)
+            if vector_run:
+                from td3.vector import resume as resume_run
             result = resume_run(resume, steps=steps, progress=not quiet)
         else:
             if env_id is None:
                 _usage_error("give an ENV_ID to train on (e.g. td3 train Pendulum-v1), or --resume DIR")
             config = make_preset(preset, env_id, **parse_overrides(set_ or []))
+            vector_run = env_id.startswith("playground:")
+            if vector_run:
+                from td3.vector import train as train_run
+            elif config.num_envs > 1:
+                _usage_error("num_envs > 1 needs a JAX-native env, e.g. playground:CheetahRun")
+            if vector_run and seeds is not None:
+                _usage_error("--seeds runs the classic loop; train playground: tasks one --seed at a time")
             if seeds is not None:
                 failed = _train_seeds(env_id, seeds, steps, preset, set_ or [], out, jobs, quiet, video)
                 raise typer.Exit(1 if failed else 0)
@@ -110,7 +120,15 @@ def train(
             f"final eval return {result.eval_returns.mean():.1f} +- {result.eval_returns.std():.1f} "
             f"over {result.eval_returns.size} episodes; run directory: {result.run_dir}"
         )
-    _finish(result.run_dir, video=video, quiet=quiet)
+    _finish(result.run_dir, video=video and not vector_run, quiet=quiet)
+
+
+def _is_vector_run(run_dir: Path) -> bool:
+    """Whether ``run_dir`` was written by the vectorized loop (td3.vector)."""
+    from td3.rundir import read_config
+    from td3.vector import LOOP
+
+    return read_config(run_dir).get("loop") == LOOP
 
 
 def _finish(run_dir: Path, video: bool, quiet: bool) -> None:

@@ -66,11 +66,12 @@ def _select(mask: jax.Array, on_true: Any, on_false: Any) -> Any:
     return jax.tree.map(pick, on_true, on_false)
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True)
 class AutoReset:
     """``num_envs`` copies of ``env`` with a time limit of ``episode_length`` steps and auto-reset.
 
-    Compared by identity (it is a static argument of jitted functions, and an env has no value equality).
+    Hashable (part of a static argument of jitted functions): the env by its identity, unless it defines
+    its own equality.
     """
 
     env: Any
@@ -140,7 +141,8 @@ def make_jax_env(env_id: str, impl: str = "jax") -> tuple[Any, int]:
         from mujoco_playground import registry
     except ImportError:
         raise EnvError(
-            f"{env_id} needs the optional extra: pip install -e '.[playground]' (or pip install 'td3[playground]')"
+            f"{env_id} needs the optional extra: pip install -e '.[playground]' "
+            "(or pip install 'td3[playground]')"
         ) from None
     tasks = sorted(registry.dm_control_suite.ALL_ENVS)
     if task not in tasks:

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -65,19 +66,25 @@ class StepLog(NamedTuple):
     finite: jax.Array  # bool: every observation and reward of this step is finite
 
 
+@dataclass(frozen=True)
 class Vector:
-    """The pure pieces of the loop for one agent, one vector of envs and one config.
+    """The pure pieces of the loop for one agent, one vector of envs and one evaluation size.
 
-    Compared by identity: it is the static argument of the jitted ``chunk`` and ``evaluate``.
+    Hashable: the static argument of the jitted ``chunk`` and ``evaluate``, so that equal settings on the
+    same env object (a resume in the same process, tests) share one compiled program.
     """
 
-    def __init__(self, agent: TD3, envs: AutoReset, eval_episodes: int) -> None:
+    agent: TD3
+    envs: AutoReset
+    eval_episodes: int
+
+    def __post_init__(self) -> None:
+        envs, agent = self.envs, self.agent
         if envs.obs_dim != agent.obs_dim or envs.act_dim != agent.act_dim:
             raise EnvError(
                 f"the env has obs {envs.obs_dim} / action {envs.act_dim}, the agent "
                 f"{agent.obs_dim} / {agent.act_dim}"
             )
-        self.agent, self.envs, self.eval_episodes = agent, envs, eval_episodes
 
     @property
     def config(self) -> TD3Config:
@@ -173,7 +180,7 @@ class Vector:
         return ret
 
 
-# Jitted once per Vector (a static argument, hashed by identity) and chunk length.
+# Jitted once per Vector (a static argument) and chunk length.
 _chunk = jax.jit(Vector.chunk, static_argnums=(0, 2), donate_argnums=1)
 _evaluate = jax.jit(Vector.evaluate, static_argnums=0)
 
