@@ -106,16 +106,16 @@ def _rows(values: list[float]) -> Batch:
 
 def test_device_replay_wraps_and_samples_only_filled_rows() -> None:
     buf = DeviceReplay.create(5, 1, 1)
-    buf = buf.add(_rows([1, 2, 3]))
+    buf = buf.add(_rows([1, 2, 3]), jnp.zeros(3))
     assert (int(buf.ptr), int(buf.size)) == (3, 3)
     sample = buf.sample(jax.random.PRNGKey(0), 200)
     assert set(np.asarray(sample.reward).tolist()) == {1.0, 2.0, 3.0}  # never an empty row
     np.testing.assert_array_equal(sample.next_obs[:, 0], sample.reward + 0.5)  # rows stay whole
-    buf = buf.add(_rows([4, 5, 6]))  # 6 overwrites the oldest row (1)
+    buf = buf.add(_rows([4, 5, 6]), jnp.zeros(3))  # 6 overwrites the oldest row (1)
     assert (int(buf.ptr), int(buf.size)) == (1, 5)
     np.testing.assert_array_equal(buf.reward, [6, 2, 3, 4, 5])
     with pytest.raises(ConfigError, match="num_envs"):
-        buf.add(_rows([0.0] * 6))
+        buf.add(_rows([0.0] * 6), jnp.zeros(6))
 
 
 # -- the loop ---------------------------------------------------------------------------------------
@@ -126,8 +126,8 @@ def _q(agent: TD3, critic, key: jax.Array) -> float:
     return float(jnp.mean(agent.q1(critic, jnp.ones((16, agent.obs_dim)), actions)))
 
 
-def _learn(env: ConstantEnv, episode_length: int, iterations: int) -> tuple[float, vector.Carry]:
-    config = toy_config()
+def _learn(env: ConstantEnv, episode_length: int, iterations: int, **changes) -> tuple[float, vector.Carry]:
+    config = toy_config(**changes)
     agent = TD3(config, 3, 2)
     vec = vector.Vector(agent, AutoReset(env, config.num_envs, episode_length), config.eval_episodes)
     carry, _ = vector._chunk(vec, vec.init(0), iterations)
@@ -147,6 +147,13 @@ def test_truncation_bootstraps_to_the_infinite_horizon_value() -> None:
     assert abs(right - 10.0) < 0.4, right
     cut, _ = _learn(ConstantEnv(terminate_at=10), episode_length=1000, iterations=800)
     assert abs(cut - 1 / (1 - 0.9 * 0.9)) < 0.4, cut
+
+
+def test_n_step_returns_bootstrap_truncation_to_the_same_value() -> None:
+    """With 3-step returns each target is (1 - 0.9^k) / (1 - 0.9) + 0.9^k Q for its own k (3, or fewer
+    before the time limit): the fixed point is 10 again, and only if gamma^k uses the true k."""
+    q, _ = _learn(ConstantEnv(), episode_length=10, iterations=400, n_step=3)
+    assert abs(q - 10.0) < 0.4, q
 
 
 def test_chunks_compile_once_and_same_seed_gives_same_bits() -> None:
@@ -216,3 +223,108 @@ def test_vector_loop_refuses_classic_schedule_settings(tmp_path: Path) -> None:
 def test_config_validation(changes: dict, message: str) -> None:
     with pytest.raises(ConfigError, match=message):
         TD3Config(**changes)
+
+
+# -- MuJoCo Playground ------------------------------------------------------------------------------
+
+PLAYGROUND = pytest.mark.needs_module("mujoco_playground", 'the extra: pip install -e ".[playground]"')
+
+
+@PLAYGROUND
+def test_playground_time_limit_stores_the_true_final_observation() -> None:
+    """On CheetahRun (impl=jax): at the time limit the stored s' is the env's own next observation, not
+    the reset one Playground's training wrapper puts there (its issue #305), and the target bootstraps."""
+    from td3.jax_envs import make_jax_env
+
+    env, length = make_jax_env("playground:CheetahRun")
+    assert length == 1000 and env.action_size == 6
+    envs = AutoReset(env, num_envs=2, episode_length=2)
+
+    @jax.jit  # one compile (MJX on CPU takes a minute or more) for everything the test looks at
+    def step(state, action, key):
+        nxt, tr, done = envs.step(state, action, key)
+        true_next = jax.vmap(env.step)(state.inner, action).obs  # the env's own next observation
+        reset_obs = jax.vmap(env.reset)(jax.random.split(key, 2)).obs  # what auto-reset starts from
+        return nxt, tr, done, true_next, reset_obs
+
+    state = envs.reset(jax.random.PRNGKey(0))
+    action = jnp.full((2, 6), 0.5)
+    state, tr, done, _, _ = step(state, action, jax.random.PRNGKey(1))
+    assert not np.any(done)
+    state, tr, done, true_next, reset_obs = step(state, action, jax.random.PRNGKey(2))
+    np.testing.assert_array_equal(done, [True, True])
+    np.testing.assert_array_equal(tr.terminated, [0.0, 0.0])
+    np.testing.assert_array_equal(tr.next_obs, true_next)
+    np.testing.assert_array_equal(state.obs, reset_obs)  # the next action starts from the reset
+    assert float(jnp.max(jnp.abs(tr.next_obs - reset_obs))) > 0.1  # the two are far apart
+
+
+@PLAYGROUND
+def test_playground_unknown_task_names_the_close_ones() -> None:
+    from td3.jax_envs import make_jax_env
+
+    with pytest.raises(EnvError, match="did you mean CheetahRun"):
+        make_jax_env("playground:CheetaRun")
+
+
+def test_cli_refuses_num_envs_on_a_gymnasium_env() -> None:
+    from typer.testing import CliRunner
+
+    from td3.cli import app
+
+    result = CliRunner().invoke(app, ["train", "Pendulum-v1", "--set", "num_envs=4"])
+    assert result.exit_code == 2
+    assert "num_envs > 1 needs a JAX-native env, e.g. playground:CheetahRun" in result.output
+
+
+# -- n-step returns ---------------------------------------------------------------------------------
+
+
+def _step_rows(rewards: list[float], next_tags: list[float], terminated: list[float]) -> Batch:
+    r = jnp.asarray(rewards, jnp.float32)
+    tag = jnp.asarray(next_tags, jnp.float32)[:, None]
+    return Batch(tag - 1000, jnp.zeros((2, 1)), r, tag, jnp.asarray(terminated, jnp.float32))
+
+
+def test_n_step_returns_stop_at_episode_ends_and_use_the_true_k() -> None:
+    """Two envs, rows written side by side (env 0 at even rows), gamma 0.5, n = 3. Hand-computed:
+
+    step 0: env 0 r=1, env 1 r=10 | step 1: env 0 r=2, env 1 r=20 terminates | step 2: env 0 r=3 reaches
+    its time limit, env 1 (a new episode) r=30.
+    """
+    buf = DeviceReplay.create(8, 1, 1)
+    buf = buf.add(_step_rows([1, 10], [100, 101], [0, 0]), jnp.asarray([0, 0]))
+    buf = buf.add(_step_rows([2, 20], [102, 103], [0, 1]), jnp.asarray([0, 1]))
+    buf = buf.add(_step_rows([3, 30], [104, 105], [0, 0]), jnp.asarray([1, 0]))
+    got = buf.n_step(jnp.asarray([0, 1, 2, 3, 5]), 3, 0.5, num_envs=2)
+    # row 0: all three steps, truncated at the third: bootstraps from its true s' with 0.5^3.
+    # row 1: stops at the termination (k = 2), cut.  row 2: k = 2, the time limit.  row 3: k = 1, cut.
+    # row 5: the newest; nothing after it is written yet, so k = 1.
+    np.testing.assert_allclose(got.reward, [1 + 0.5 * 2 + 0.25 * 3, 10 + 0.5 * 20, 2 + 0.5 * 3, 20, 30])
+    np.testing.assert_array_equal(got.discount, [0.125, 0.25, 0.25, 0.5, 0.5])
+    np.testing.assert_array_equal(got.next_obs[:, 0], [104, 103, 104, 103, 105])
+    np.testing.assert_array_equal(got.terminated, [0, 1, 0, 1, 0])
+    np.testing.assert_array_equal(got.obs[:, 0], [100 - 1000, 101 - 1000, 102 - 1000, 103 - 1000, 105 - 1000])
+    # Two more steps fill the ring (8 rows) and overwrite the oldest: step 4 lands on rows 0 and 1.
+    buf = buf.add(_step_rows([4, 40], [106, 107], [0, 0]), jnp.asarray([0, 0]))
+    buf = buf.add(_step_rows([5, 50], [200, 201], [0, 0]), jnp.asarray([0, 0]))
+    got = buf.n_step(jnp.asarray([6, 0]), 3, 0.5, num_envs=2)
+    # row 6 (step 3) goes on to row 0 (step 4) and stops there: row 2 beyond is the oldest, not the future.
+    np.testing.assert_allclose(got.reward, [4 + 0.5 * 5, 5])
+    np.testing.assert_array_equal(got.discount, [0.25, 0.5])
+    np.testing.assert_array_equal(got.next_obs[:, 0], [200, 200])
+    with pytest.raises(ConfigError, match="multiple of num_envs"):
+        buf.n_step(jnp.asarray([0]), 3, 0.5, num_envs=3)
+
+
+def test_one_step_batches_leave_the_target_as_the_paper_writes_it() -> None:
+    """discount=None is gamma; a discount of gamma^1 per row gives the same targets to the bit."""
+    agent = TD3(toy_config(), 3, 2)
+    state = agent.init(jax.random.PRNGKey(0))
+    rows = Batch(jnp.ones((4, 3)), jnp.zeros((4, 2)), jnp.arange(4.0), jnp.ones((4, 3)), jnp.zeros(4))
+    key = jax.random.PRNGKey(1)
+    plain = agent.target(state, rows, key)
+    explicit = agent.target(state, rows._replace(discount=jnp.full(4, 0.9, jnp.float32)), key)
+    np.testing.assert_array_equal(plain, explicit)
+    halved = agent.target(state, rows._replace(discount=jnp.full(4, 0.45, jnp.float32)), key)
+    np.testing.assert_allclose(halved - rows.reward, 0.5 * (plain - rows.reward), rtol=1e-6)

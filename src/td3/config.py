@@ -63,6 +63,11 @@ class TD3Config:
     updates_per_step: int = _f(
         1, "vectorized loop: updates after each step of all num_envs envs (FastTD3 uses 2)"
     )
+    n_step: int = _f(
+        1,
+        "vectorized loop: n-step returns that stop at episode ends, bootstrapping with gamma^k for the "
+        "true k; 1 = the paper's one-step target",
+    )
 
     def __post_init__(self) -> None:
         _check_types(self)
@@ -166,6 +171,7 @@ def _check_ranges(c: TD3Config) -> None:
         "num_envs rows; raise buffer_size",
     )
     need(c.updates_per_step >= 1, f"updates_per_step must be >= 1, got {c.updates_per_step}")
+    need(c.n_step >= 1, f"n_step must be >= 1, got {c.n_step}")
 
 
 # The paper uses 1,000 random steps on these three small tasks (Fujimoto et al. 2018, appendix).

@@ -22,13 +22,18 @@ Params = Any
 
 
 class Batch(NamedTuple):
-    """A mini-batch of transitions (s, a, r, s', terminated); actions in [-1, 1]."""
+    """A mini-batch of transitions (s, a, r, s', terminated); actions in [-1, 1].
+
+    ``discount``, where given, replaces gamma per row in the target (n-step returns: gamma^k with the
+    k steps actually summed into ``reward``); None (the classic loop) is the paper's gamma.
+    """
 
     obs: jax.Array
     action: jax.Array
     reward: jax.Array
     next_obs: jax.Array
     terminated: jax.Array
+    discount: jax.Array | None = None
 
 
 class TrainState(struct.PyTreeNode):
@@ -104,7 +109,8 @@ class TD3(struct.PyTreeNode):
         next_action = jnp.clip(next_action + noise, -1.0, 1.0)
         next_q = self.critic_net().apply(state.critic_target, batch.next_obs, next_action)  # step 7
         y_next = jnp.min(next_q, axis=0)  # step 8: clipped double-Q (a no-op with one critic)
-        y = batch.reward + c.gamma * (1.0 - batch.terminated) * y_next  # step 9: truncation bootstraps
+        discount = c.gamma if batch.discount is None else batch.discount  # gamma^k for k-step returns
+        y = batch.reward + discount * (1.0 - batch.terminated) * y_next  # step 9: truncation bootstraps
         return jax.lax.stop_gradient(y)
 
     def update(self, state: TrainState, batch: Batch) -> tuple[TrainState, dict[str, jax.Array]]:

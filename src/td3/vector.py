@@ -112,7 +112,9 @@ class Vector:
         """updates_per_step calls of TD3.update (steps 4-15), each on its own mini-batch."""
 
         def one(state: TrainState, k: jax.Array) -> tuple[TrainState, dict[str, jax.Array]]:
-            return self.agent.update(state, replay.sample(k, self.config.batch_size))  # step 4, then 5-15
+            c = self.config
+            batch = replay.sample(k, c.batch_size, c.n_step, c.gamma, self.envs.num_envs)  # step 4
+            return self.agent.update(state, batch)  # steps 5-15
 
         train, metrics = jax.lax.scan(one, train, jax.random.split(key, self.config.updates_per_step))
         return train, jax.tree.map(jnp.nanmean, metrics)  # actor_loss is NaN on delayed updates
@@ -133,7 +135,7 @@ class Vector:
 
         action = jax.lax.cond(carry.t < c.start_steps, uniform, explore, None)
         env, transition, done = self.envs.step(carry.env, action, env_key)
-        replay = carry.replay.add(transition)  # step 1
+        replay = carry.replay.add(transition, done)  # step 1
         t = carry.t + n
         ep_return = carry.ep_return + transition.reward
         ep_length = carry.ep_length + 1
@@ -196,6 +198,11 @@ def _check(config: TD3Config) -> None:
         raise ConfigError(
             "the vectorized loop runs updates_per_step updates after each step of all envs; "
             "leave update_every at 1 and overlap_updates off"
+        )
+    if config.n_step > 1 and config.buffer_size % config.num_envs:
+        raise ConfigError(
+            f"n_step > 1 needs buffer_size ({config.buffer_size}) to be a multiple of num_envs "
+            f"({config.num_envs}), e.g. {config.buffer_size // config.num_envs * config.num_envs}"
         )
 
 
