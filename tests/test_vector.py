@@ -255,7 +255,8 @@ def test_playground_time_limit_stores_the_true_final_observation() -> None:
     np.testing.assert_array_equal(done, [True, True])
     np.testing.assert_array_equal(tr.terminated, [0.0, 0.0])
     np.testing.assert_array_equal(tr.next_obs, true_next)
-    np.testing.assert_array_equal(state.obs, reset_obs)  # the next action starts from the reset
+    # The next action starts from the reset (two compiled copies of reset: equal to float32 rounding).
+    np.testing.assert_allclose(state.obs, reset_obs, rtol=0, atol=1e-4)
     assert float(jnp.max(jnp.abs(tr.next_obs - reset_obs))) > 0.1  # the two are far apart
 
 
