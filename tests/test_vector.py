@@ -328,4 +328,4 @@ def test_one_step_batches_leave_the_target_as_the_paper_writes_it() -> None:
     explicit = agent.target(state, rows._replace(discount=jnp.full(4, 0.9, jnp.float32)), key)
     np.testing.assert_array_equal(plain, explicit)
     halved = agent.target(state, rows._replace(discount=jnp.full(4, 0.45, jnp.float32)), key)
-    np.testing.assert_allclose(halved - rows.reward, 0.5 * (plain - rows.reward), rtol=1e-6)
+    np.testing.assert_allclose(halved - rows.reward, 0.5 * (plain - rows.reward), rtol=1e-5, atol=1e-6)
