@@ -101,6 +101,20 @@ def test_resume_takes_the_unfinished_trials_from_their_own_files(tmp_path: Path)
     assert [t["dir"] for t in unfinished(out)] == dirs[3:]
 
 
+def test_resume_runs_the_furthest_checkpoint_first(tmp_path: Path) -> None:
+    # On fewer cores than trials, a half-done run ends before new ones start; ties keep the sweep's order.
+    out = tmp_path / "sweep"
+    dirs = _spec(out, 5)
+    for d, step in zip(dirs, [None, 200, 700, None, 200], strict=True):
+        if step is not None:
+            root = out / d / "checkpoints"
+            (root / f"step_{step:09d}").mkdir(parents=True)
+            rundir.write_json_atomic(root / "latest", {"dir": f"step_{step:09d}"})
+    (out / dirs[3] / "checkpoints").mkdir(parents=True)
+    (out / dirs[3] / "checkpoints" / "latest").write_text("{torn")  # the trial itself reports this
+    assert [t["dir"] for t in unfinished(out)] == [dirs[2], dirs[1], dirs[4], dirs[0], dirs[3]]
+
+
 def test_a_second_driver_on_a_sweep_is_refused(tmp_path: Path) -> None:
     out = tmp_path / "sweep"
     _spec(out, 1)

@@ -111,6 +111,14 @@ def _pointed(root: Path) -> str | None:
     return name if isinstance(name, str) else None
 
 
+def latest_step(root: Path) -> int | None:
+    """The step of the checkpoint ``latest`` names, or None when there is none or it is unreadable."""
+    name = _pointed(root)
+    if name is None or not name.startswith("step_") or not name[5:].isdigit():
+        return None
+    return int(name[5:]) if (root / name).is_dir() else None
+
+
 def latest(root: Path) -> Path | None:
     """The folder ``latest`` points to, or None when there is no checkpoint."""
     pointer = root / _POINTER

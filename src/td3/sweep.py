@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from td3 import rundir, stats
+from td3 import checkpoint, rundir, stats
 from td3.config import TD3Config, parse_overrides, preset
 from td3.errors import ConfigError, RunDirError, RunLockedError, TD3Error, WriteError
 
@@ -534,10 +534,15 @@ def _finished(run_dir: Path, steps: int) -> bool:
 
 
 def unfinished(out: str | Path) -> list[dict[str, Any]]:
-    """The trials of the sweep in ``out`` that ``--resume`` runs: those whose status.json is not final."""
+    """The trials of the sweep in ``out`` that ``--resume`` runs: those whose status.json is not final.
+
+    Furthest checkpoint first (ties in the sweep's order), so that on fewer cores than trials the
+    half-done runs end before new ones start.
+    """
     out = Path(out)
     spec = read_spec(out)
-    return [t for t in spec["trials"] if not _finished(out / t["dir"], int(spec["steps"]))]
+    left = [t for t in spec["trials"] if not _finished(out / t["dir"], int(spec["steps"]))]
+    return sorted(left, key=lambda t: -(checkpoint.latest_step(out / t["dir"] / "checkpoints") or 0))
 
 
 def _tuner(out: Path, spec: dict[str, Any], trials: list[dict[str, Any]], quiet: bool) -> Any:
