@@ -22,7 +22,7 @@ from td3.errors import ConfigError
         ({"start_steps": 25e3}, r"start_steps must be an integer, got 25000.0"),
         ({"hidden_sizes": (0, 4)}, r"hidden_sizes must be positive"),
         ({"actor_lr": float("nan")}, r"actor_lr must be a finite number"),
-        ({"matmul_dtype": "float16"}, r"matmul_dtype must be one of float32, bfloat16, got 'float16'"),
+        ({"matmul_dtype": "float16"}, r"matmul_dtype must be one of float32, bfloat16, auto, got 'float16'"),
         ({"matmul_dtype": 16}, r"matmul_dtype must be a string"),
         ({"update_every": 0}, r"update_every must be >= 1, got 0"),
         ({"overlap_updates": True}, r"overlap_updates needs rounds .*: set update_every > 1 too"),

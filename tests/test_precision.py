@@ -1,5 +1,6 @@
 """The bfloat16 matmul switch: inputs rounded to 8 mantissa bits, sums in float32, both directions."""
 
+import json
 import re
 from pathlib import Path
 
@@ -9,7 +10,7 @@ import numpy as np
 import pytest
 
 from td3.config import TD3Config
-from td3.networks import matmul
+from td3.networks import auto_matmul_dtype, cpu_has_bf16_matmul, matmul
 from td3.update import TD3, Batch
 
 EPS = 2.0**-10  # below bfloat16's spacing at 1 (2^-7): 1 + EPS rounds to 1, exact in float32
@@ -105,3 +106,29 @@ def test_every_bfloat16_matmul_of_the_update_multiplies_bfloat16() -> None:
             wide.append(shapes)
     assert len(wide) >= 10  # forward, dx and dkernel of the hidden layers of all four networks
     assert [s for s in wide if not (s[1].startswith("bf16") and s[2].startswith("bf16"))] == []
+
+
+CPUINFO = "processor\t: 0\nmodel name\t: X\nflags\t\t: fpu sse2 avx2 {}\n\nprocessor\t: 1\n"
+
+
+@pytest.mark.parametrize(
+    ("extra", "want"),
+    [("avx512f avx512_bf16", True), ("amx_tile amx_bf16", True), ("avx512f amx_tile", False)],
+)
+def test_bf16_matrix_instructions_are_read_from_the_cpu_flags(extra: str, want: bool) -> None:
+    assert cpu_has_bf16_matmul(CPUINFO.format(extra)) is want
+    assert cpu_has_bf16_matmul("no flags line here") is False  # an unknown CPU gets float32
+
+
+def test_auto_is_resolved_before_the_run_and_recorded(tmp_path: Path) -> None:
+    from tiny_pendulum import tiny
+
+    import td3
+
+    here = "bfloat16" if cpu_has_bf16_matmul() else "float32"  # a CPU backend: the flags decide
+    assert auto_matmul_dtype() == here and TD3Config(matmul_dtype="auto").resolved().matmul_dtype == here
+    td3.train("Pendulum-v1", tiny(matmul_dtype="auto"), steps=300, out=tmp_path / "run", progress=False)
+    config = json.loads((tmp_path / "run" / "config.json").read_text())["config"]
+    assert config["matmul_dtype"] == here  # what was used, so a resume elsewhere keeps the arithmetic
+    x, kernel = jnp.array([[256.0, 1.0]]), jnp.ones((2, 2))
+    np.testing.assert_array_equal(matmul(x, kernel, "auto"), matmul(x, kernel, here))

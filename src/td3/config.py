@@ -15,7 +15,7 @@ from typing import Any
 
 from td3.errors import ConfigError
 
-MATMUL_DTYPES = ("float32", "bfloat16")
+MATMUL_DTYPES = ("float32", "bfloat16", "auto")
 _MAY_BE_EMPTY = ("actor_hidden_sizes", "critic_hidden_sizes")  # empty = hidden_sizes
 
 
@@ -46,7 +46,9 @@ class TD3Config:
     log_every: int = _f(1_000, "env steps between TensorBoard scalars and plain log lines")
     matmul_dtype: str = _f(
         "float32",
-        "matmul input precision: float32, or bfloat16 (mixed precision; params and sums stay float32)",
+        "matmul input precision: float32, bfloat16 (mixed precision; params and sums stay float32), or "
+        "auto (bfloat16 on a GPU or a CPU with bfloat16 matrix instructions, else float32; config.json "
+        "records the one used)",
     )
     update_every: int = _f(
         1,
@@ -113,6 +115,14 @@ class TD3Config:
     def replace(self, **changes: Any) -> TD3Config:
         """A copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)
+
+    def resolved(self) -> TD3Config:
+        """This config as a run uses it: ``matmul_dtype="auto"`` replaced by the dtype this machine gets."""
+        if self.matmul_dtype != "auto":
+            return self
+        from td3.networks import auto_matmul_dtype  # imports JAX: only when asked
+
+        return self.replace(matmul_dtype=auto_matmul_dtype())
 
     def to_dict(self) -> dict[str, Any]:
         out = dataclasses.asdict(self)

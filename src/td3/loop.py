@@ -214,6 +214,7 @@ def train(
     name = env_name(env)
     config = config if config is not None else preset(preset_name, name if isinstance(env, str) else None)
     check_classic(config)
+    config = config.resolved()  # config.json records the dtype matmul_dtype="auto" chose here
     train_env = make_env(env)
     run_dir = Path(out) if out is not None else rundir.default_run_dir(name, preset_name, seed)
     record = {

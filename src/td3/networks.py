@@ -7,12 +7,43 @@ weights, zero biases) is a different starting point.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+_BF16_MATMUL_FLAGS = ("amx_bf16", "avx512_bf16")  # x86 CPU flags (Linux /proc/cpuinfo names)
+
+
+def cpu_has_bf16_matmul(cpuinfo: str | None = None) -> bool:
+    """Whether the CPU multiplies bfloat16 matrices in hardware (AMX-BF16 or AVX512-BF16).
+
+    Read from Linux's /proc/cpuinfo (or the ``cpuinfo`` text given); False where it cannot be read,
+    so an unknown CPU gets float32. The speed-up of bfloat16 was measured on a CPU with both flags.
+    """
+    if cpuinfo is None:
+        try:
+            with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+                cpuinfo = f.read()
+        except OSError:
+            return False
+    for line in cpuinfo.splitlines():
+        if line.startswith("flags"):
+            flags = set(line.partition(":")[2].split())
+            return any(flag in flags for flag in _BF16_MATMUL_FLAGS)
+    return False
+
+
+@functools.cache
+def auto_matmul_dtype() -> str:
+    """What ``matmul_dtype="auto"`` means here: bfloat16 on a GPU or a CPU with bfloat16 matrix
+    instructions, float32 elsewhere. (A GPU's or TPU's matrix units take bfloat16 natively.)"""
+    if jax.default_backend() in ("gpu", "cuda", "rocm", "tpu"):
+        return "bfloat16"
+    return "bfloat16" if cpu_has_bf16_matmul() else "float32"
 
 
 def matmul(x: jax.Array, kernel: jax.Array, dtype: str = "float32") -> jax.Array:
@@ -22,6 +53,8 @@ def matmul(x: jax.Array, kernel: jax.Array, dtype: str = "float32") -> jax.Array
     float32; the inputs of every matmul, forward and backward, keep 8 mantissa bits instead of 24.
     On a CPU with AMX the benchmark measured these matmuls at ~2x the float32 rate (see README, Speed).
     """
+    if dtype == "auto":
+        dtype = auto_matmul_dtype()
     if dtype == "float32" or kernel.shape[-1] == 1:
         # A scalar output layer is a matrix-vector product: memory-bound, no faster in bfloat16.
         return x @ kernel

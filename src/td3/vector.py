@@ -267,6 +267,7 @@ def train(
         raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
     config = config if config is not None else preset(preset_name)
     _check(config)
+    config = config.resolved()  # config.json records the dtype matmul_dtype="auto" chose here
     made, length, env_id, name = _resolve(env, episode_length, impl)
     envs = AutoReset(made, config.num_envs, length)
     run_dir = Path(out) if out is not None else rundir.default_run_dir(name, preset_name, seed)
