@@ -204,6 +204,13 @@ def test_config_validation(changes: dict, message: str) -> None:
         TD3Config(**changes)
 
 
+def test_bad_steps_or_seed_are_refused_before_an_env_is_made() -> None:
+    with pytest.raises(ConfigError, match="steps must be a positive integer, got 0"):
+        vector.train(None, steps=0)
+    with pytest.raises(ConfigError, match="seed must be a non-negative integer, got -1"):
+        vector.train(None, steps=10, seed=-1)
+
+
 class ModelEnv(ConstantEnv):
     """Resets as Playground's do when run op by op: an array the env holds on a device (its model) goes
     into the state, and one array fills two fields (PendulumSwingup's qacc and qacc_smooth)."""

@@ -191,6 +191,14 @@ def _check_finite(obs: np.ndarray, reward: float, step: int) -> None:
         raise NonFiniteError(f"the environment returned a NaN or inf reward ({reward}) at step {step}")
 
 
+def check_steps_seed(steps: Any, seed: Any) -> None:
+    """A run's step count and seed, as both loops take them; raises ConfigError naming the bad one."""
+    if not isinstance(steps, int) or isinstance(steps, bool) or steps <= 0:
+        raise ConfigError(f"steps must be a positive integer, got {steps!r}")
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
+
+
 def train(
     env: EnvLike,
     config: TD3Config | None = None,
@@ -207,10 +215,7 @@ def train(
     ``config`` defaults to the preset named ``preset_name``. Returns a TrainResult holding the
     final state, the last evaluation's returns and the run directory.
     """
-    if not isinstance(steps, int) or isinstance(steps, bool) or steps <= 0:
-        raise ConfigError(f"steps must be a positive integer, got {steps!r}")
-    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
-        raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
+    check_steps_seed(steps, seed)
     name = env_name(env)
     config = config if config is not None else preset(preset_name, name if isinstance(env, str) else None)
     check_classic(config)

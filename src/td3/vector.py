@@ -35,7 +35,7 @@ from td3.device_replay import DeviceReplay
 from td3.errors import CheckpointError, ConfigError, EnvError, NonFiniteError
 from td3.jax_envs import AutoReset, VecState, make_jax_env
 from td3.logs import Progress, RunLogger
-from td3.loop import EVAL_SEED_OFFSET, Hooks, TrainResult, _StopFlag, end_status
+from td3.loop import EVAL_SEED_OFFSET, Hooks, TrainResult, _StopFlag, check_steps_seed, end_status
 from td3.memory import check_buffer
 from td3.policy import train_state_from
 from td3.replay import ReplayBuffer
@@ -261,10 +261,7 @@ def train(
 ) -> TrainResult:
     """Train TD3 with the vectorized loop on ``env`` (``playground:TASK`` or a JAX env instance with
     ``episode_length``) and write an ordinary td3 run directory."""
-    if not isinstance(steps, int) or isinstance(steps, bool) or steps <= 0:
-        raise ConfigError(f"steps must be a positive integer, got {steps!r}")
-    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
-        raise ConfigError(f"seed must be a non-negative integer, got {seed!r}")
+    check_steps_seed(steps, seed)
     config = config if config is not None else preset(preset_name)
     _check(config)
     config = config.resolved()  # config.json records the dtype matmul_dtype="auto" chose here
