@@ -13,6 +13,7 @@ import gymnasium as gym
 import jax
 import numpy as np
 import pytest
+import tiny_pendulum
 
 import td3
 from td3 import checkpoint
@@ -20,15 +21,9 @@ from td3.errors import CheckpointError, RunDirError
 
 
 def tiny(**changes) -> td3.TD3Config:
-    base = dict(
-        hidden_sizes=(32, 32),
-        start_steps=300,
-        batch_size=64,
-        eval_every=400,
-        eval_episodes=2,
-        checkpoint_every=500,
-    )
-    return td3.TD3Config(**{**base, **changes})
+    # tiny_pendulum's run, evaluated every 400 and checkpointed every 500 steps: the resume points
+    # below (a checkpoint at 500 that is not an evaluation step) are built on these two values.
+    return tiny_pendulum.tiny(**{"eval_every": 400, "checkpoint_every": 500, "log_every": 1000, **changes})
 
 
 class InterruptAt(gym.Wrapper):
