@@ -6,8 +6,6 @@ The logic is tested on the toy JAX envs (compiled in seconds); one test loads a 
 from __future__ import annotations
 
 import json
-import os
-import signal
 import sys
 
 import gymnasium as gym
@@ -16,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from jax_toy_envs import ConstantEnv, CounterEnv, ToyState
+from tiny_pendulum import InterruptAt
 
 import td3
 from td3 import jax_gym
@@ -117,20 +116,6 @@ def test_missing_extra_names_the_install(monkeypatch) -> None:
     monkeypatch.setitem(sys.modules, "mujoco_playground", None)  # import mujoco_playground raises
     with pytest.raises(EnvError, match=r"playground-gym:CheetahRun needs the optional extra: pip install"):
         make_env("playground-gym:CheetahRun")
-
-
-class InterruptAt(gym.Wrapper):
-    """Sends this process SIGINT during its ``at``-th step: a Ctrl-C at a known moment."""
-
-    def __init__(self, env: gym.Env, at: int) -> None:
-        super().__init__(env)
-        self.at, self.count = at, 0
-
-    def step(self, action):
-        self.count += 1
-        if self.count == self.at:
-            os.kill(os.getpid(), signal.SIGINT)
-        return self.env.step(action)
 
 
 def test_classic_loop_trains_and_resumes_exactly_through_the_bridge(tmp_path) -> None:

@@ -3,7 +3,6 @@
 import csv
 import json
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -14,6 +13,7 @@ import jax
 import numpy as np
 import pytest
 import tiny_pendulum
+from tiny_pendulum import InterruptAt
 
 import td3
 from td3 import checkpoint
@@ -24,20 +24,6 @@ def tiny(**changes) -> td3.TD3Config:
     # tiny_pendulum's run, evaluated every 400 and checkpointed every 500 steps: the resume points
     # below (a checkpoint at 500 that is not an evaluation step) are built on these two values.
     return tiny_pendulum.tiny(**{"eval_every": 400, "checkpoint_every": 500, "log_every": 1000, **changes})
-
-
-class InterruptAt(gym.Wrapper):
-    """Sends this process SIGINT during its ``at``-th step: a Ctrl-C at a known moment."""
-
-    def __init__(self, env: gym.Env, at: int) -> None:
-        super().__init__(env)
-        self.at, self.count = at, 0
-
-    def step(self, action):
-        self.count += 1
-        if self.count == self.at:
-            os.kill(os.getpid(), signal.SIGINT)
-        return self.env.step(action)
 
 
 def _interrupting_factory(env_id: str, at: int):

@@ -1,10 +1,14 @@
-"""The tiny Pendulum-v1 run that fault and sweep-trial tests compare against a straight run of it."""
+"""The tiny Pendulum-v1 run that resume, fault and sweep-trial tests compare against a straight run of it,
+and the Ctrl-C they interrupt it with."""
 
 from __future__ import annotations
 
 import csv
+import os
+import signal
 from pathlib import Path
 
+import gymnasium as gym
 import jax
 import numpy as np
 
@@ -33,3 +37,17 @@ def eval_rows(run: Path) -> list[list[str]]:
 
 def actor(run: Path) -> np.ndarray:
     return np.concatenate([np.ravel(x) for x in jax.tree.leaves(td3.load(run).policy.actor)])
+
+
+class InterruptAt(gym.Wrapper):
+    """Sends this process SIGINT during its ``at``-th step: a Ctrl-C at a known moment."""
+
+    def __init__(self, env: gym.Env, at: int) -> None:
+        super().__init__(env)
+        self.at, self.count = at, 0
+
+    def step(self, action):
+        self.count += 1
+        if self.count == self.at:
+            os.kill(os.getpid(), signal.SIGINT)
+        return self.env.step(action)
