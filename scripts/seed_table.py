@@ -16,7 +16,8 @@ early run and a longer later one) counts once, by its longest run. Per group, fr
 Below the table, issue 15's bfloat16 rule, fixed before the runs: on Ant-v5 and on HalfCheetah-v5, the
 "last 5 <= 500k" mean over seeds 0-2 with bfloat16 matmuls against float32's; if on both tasks the
 bfloat16 mean is at least 90% of the float32 mean and the two 95% intervals overlap, the default becomes
-``matmul_dtype="auto"``, otherwise float32 stays. It says "pending" until both have seeds 0-2 at 500k.
+``matmul_dtype="auto"``, otherwise float32 stays. A task fails once it has seeds 0-2 of both; the
+decision is "pending" until a task fails or both pass.
 """
 
 from __future__ import annotations
@@ -176,10 +177,14 @@ def bf16_rule(found: dict[tuple[str, str], list[Run]]) -> str:
             f"bfloat16 {m16:.0f} [{lo16:.0f}, {hi16:.0f}]: ratio {ratio:.2f}, "
             f"intervals {'overlap' if overlap else 'do not overlap'} -> {verdict}"
         )
-    if None in passes:
+    failed = [env for env, ok in zip(BF16_TASKS, passes, strict=True) if ok is False]
+    if failed:  # the rule needs both tasks to pass, so one failure decides it
+        pending = " (the other task's runs complete the record)" if None in passes else ""
+        lines.append(f"  decision: keep float32 (fails on {', '.join(failed)}){pending}")
+    elif None in passes:
         lines.append("  decision: pending")
     else:
-        lines.append(f"  decision: {'matmul_dtype=auto' if all(passes) else 'keep float32'}")
+        lines.append("  decision: matmul_dtype=auto")
     return "\n".join(lines)
 
 
