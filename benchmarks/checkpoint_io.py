@@ -2,9 +2,9 @@
 
     python benchmarks/checkpoint_io.py [--transitions 1000000] [--dir DIR]
 
-Fills ``td3.replay.ReplayBuffer`` with Ant-v5-sized random transitions (obs 105, action 8, episodes of
-1,000 steps), builds the fujimoto preset's TrainState, and times ``td3.checkpoint.save`` (write, fsync,
-rename, pointer update) and ``td3.checkpoint.load`` (npz with allow_pickle=False) plus the rebuild of
+Fills ``td3.agent.replay.ReplayBuffer`` with Ant-v5-sized random transitions (obs 105, action 8, episodes of
+1,000 steps), builds the fujimoto preset's TrainState, and times ``td3.store.checkpoint.save`` (write, fsync,
+rename, pointer update) and ``td3.store.checkpoint.load`` (npz with allow_pickle=False) plus the rebuild of
 the buffer. Prints one markdown table.
 """
 
@@ -19,10 +19,10 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from td3 import checkpoint
-from td3.config import TD3Config
-from td3.replay import ReplayBuffer
-from td3.update import TD3
+from td3.agent.config import TD3Config
+from td3.agent.replay import ReplayBuffer
+from td3.agent.update import TD3
+from td3.store import checkpoint
 
 
 def fill(n: int, obs_dim: int = 105, act_dim: int = 8, episode: int = 1000) -> ReplayBuffer:

@@ -5,7 +5,7 @@
 Without RUN_DIR it trains a 300-step Ant-v5 run with the committed network size (105 -> 256 -> 256 -> 8;
 the weights' values do not change the timing). Times, on one thread where the library allows it:
 onnxruntime (intra/inter-op threads 1), ``td3.load(DIR).policy(obs)`` (jitted JAX plus its numpy
-conversions), the jitted actor alone on a device array, and the npz's ``td3.export.numpy_policy``.
+conversions), the jitted actor alone on a device array, and the npz's ``td3.use.export.numpy_policy``.
 Prints one markdown table: per call, the fastest of 7 repeats of the mean over ``--calls`` calls.
 """
 
@@ -59,7 +59,7 @@ def main() -> None:
     options.intra_op_num_threads = options.inter_op_num_threads = 1
     session = ort.InferenceSession(str(onnx_path), options, providers=["CPUExecutionProvider"])
     policy = td3.load(run_dir).policy
-    host = td3.export.numpy_policy(npz_path)
+    host = td3.use.export.numpy_policy(npz_path)
     obs = np.random.default_rng(0).standard_normal((1, policy.agent.obs_dim)).astype(np.float32)
     device_obs = jax.device_put(obs)
     jitted = policy._act
@@ -74,7 +74,7 @@ def main() -> None:
             "JAX jitted actor alone (device array in, blocked)",
             per_call_us(lambda o: jitted(policy.actor, o).block_until_ready(), device_obs, args.calls),
         ),
-        ("numpy `td3.export.numpy_policy(npz)`", per_call_us(host, obs, args.calls)),
+        ("numpy `td3.use.export.numpy_policy(npz)`", per_call_us(host, obs, args.calls)),
     ]
     print(f"onnxruntime {ort.__version__}, jax {jax.__version__}, numpy {np.__version__}; batch 1")
     print("| policy | per call (us) |\n|---|---|")

@@ -8,7 +8,7 @@ For whoever is lent a GPU, from the repository root (under 10 minutes in all wit
     python benchmarks/gpu_playground.py --budget 120 --set num_envs=4096 --out runs/gpu_4096
 
 Trains ``--env`` (default playground:CheetahRun, impl=jax: MJX in JAX, compiled with the learner into
-one program) with the vectorized loop (td3.vector), preset ``--preset`` (default fast: FastTD3's
+one program) with the vectorized loop (td3.training.vector), preset ``--preset`` (default fast: FastTD3's
 published Playground settings) plus ``--set`` changes, for ``--budget`` wall-clock seconds on the run's
 own clock (eval.csv's wall_s, from the start of the training loop, so compiles count; see
 wallclock.py). Prints one line per figure and writes ``--out``/gpu_playground.json (the device,
@@ -47,7 +47,7 @@ def main() -> int:
 
     import jax
 
-    from td3.envs import PLAYGROUND_PREFIX
+    from td3.envs.ids import PLAYGROUND_PREFIX
     from td3.errors import TD3Error
 
     devices = jax.devices()

@@ -6,10 +6,11 @@
 Needs the extra: pip install -e ".[playground]". Trains ``--env`` (default playground:CheetahRun) for
 ``--budget`` wall-clock seconds (default 1800) twice, each an ordinary td3 run directory under ``--out``:
 
-- ``vector/``: the vectorized loop (td3.vector) on ``playground:TASK``, preset ``--preset`` (default
+- ``vector/``: the vectorized loop (td3.training.vector) on ``playground:TASK``, preset ``--preset`` (default
   fast-cpu), plus ``--vector-set`` changes;
-- ``classic/``: the classic single-env loop (td3.loop) on ``playground-gym:TASK``, the same task one env
-  at a time through td3.jax_gym, preset ``--classic-preset`` (default fujimoto), plus ``--classic-set``.
+- ``classic/``: the classic single-env loop (td3.training.classic) on ``playground-gym:TASK``, the same task
+  one env at a time through td3.envs.bridge, preset ``--classic-preset`` (default fujimoto), plus
+  ``--classic-set``.
 
 ``--schedule parallel`` (default) runs both at once, each pinned to one core of its own (``--cores``,
 default the first two this process may use) with one XLA thread; ``sequential`` runs one after the
@@ -21,7 +22,7 @@ classic loop's time; the vectorized loop evaluates its episodes side by side in 
 The budget is measured on each run's own clock (eval.csv's wall_s: from the start of its training
 loop, so JIT compiles and evaluations count; see wallclock.py). Writes ``--out``/summary.json (both
 measurements: env-steps/s, updates/s, every evaluation with its wall_s, the return at the budget),
-``--out``/return_vs_wallclock.png (td3.plot against wall-clock time, both loops) and prints a markdown
+``--out``/return_vs_wallclock.png (td3.use.plot against wall-clock time, both loops) and prints a markdown
 table for the docs. Each leg's output goes to ``--out``/<leg>.log.
 """
 
@@ -72,7 +73,7 @@ def _shown(value: Any) -> str:
 
 def start(cmd: list[str], cores: list[int], log: Path) -> subprocess.Popen:
     """The leg's process on ``cores`` (set before it imports anything), one XLA thread per core."""
-    from td3.parallel import SINGLE_THREAD_XLA
+    from td3.training.parallel import SINGLE_THREAD_XLA
 
     env = dict(os.environ)
     if len(cores) == 1:
@@ -117,10 +118,10 @@ def main() -> int:
     p.add_argument("--out", type=Path, default=None, help="[default: runs/playground_wallclock__<time>]")
     args = p.parse_args()
 
-    from td3.config import parse_overrides
-    from td3.envs import PLAYGROUND_PREFIX, gym_env_id
+    from td3.agent.config import parse_overrides
+    from td3.envs.ids import PLAYGROUND_PREFIX, gym_env_id
     from td3.errors import TD3Error
-    from td3.plot import plot_runs
+    from td3.use.plot import plot_runs
 
     try:
         if not args.env.startswith(PLAYGROUND_PREFIX):

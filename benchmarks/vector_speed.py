@@ -18,10 +18,10 @@ import time
 
 import jax
 
-from td3 import vector
-from td3.config import TD3Config
-from td3.jax_envs import AutoReset, make_jax_env
-from td3.update import TD3
+from td3.agent.config import TD3Config
+from td3.agent.update import TD3
+from td3.envs.native import AutoReset, make_jax_env
+from td3.training import vector
 
 
 def main() -> None:

@@ -2,7 +2,8 @@
 gpu_playground.py build on it).
 
 A budget run is an ordinary td3 run directory, trained by td3's own loops (``playground:TASK``: the
-vectorized loop, td3.vector; any other id, e.g. ``playground-gym:TASK``: the classic loop, td3.loop).
+vectorized loop, td3.training.vector; any other id, e.g. ``playground-gym:TASK``: the classic loop,
+td3.training.classic).
 Its clock is the run's own: eval.csv's ``wall_s``, which starts with the training loop, so JIT compiles
 and evaluations count and importing and loading the env do not. The run is stopped at the budget the
 way Ctrl-C stops it: a timer, started at the step-0 evaluation for the time left, sends this process
@@ -73,7 +74,7 @@ class BudgetStop:
 
 
 def latest_wall_s(run_dir: Path) -> float:
-    from td3.logs import read_csv
+    from td3.store.logs import read_csv
 
     rows = read_csv(run_dir / "eval.csv")
     return float(rows[-1]["wall_s"]) if rows else 0.0
@@ -91,9 +92,10 @@ def train_for(
     """Train on ``env_id`` with the preset plus ``sets`` until ``budget_s`` wall seconds; the run dir.
 
     ``progress``: one line per evaluation (wall seconds, step, return)."""
-    from td3 import loop, vector
-    from td3.config import preset
-    from td3.envs import PLAYGROUND_PREFIX
+    from td3.agent.config import preset
+    from td3.envs.ids import PLAYGROUND_PREFIX
+    from td3.training import classic as loop
+    from td3.training import vector
 
     config = preset(preset_name, env_id, **{**BOOKKEEPING, **sets})
     train = vector.train if env_id.startswith(PLAYGROUND_PREFIX) else loop.train
@@ -120,8 +122,8 @@ def measure(run_dir: Path, budget_s: float) -> dict[str, Any]:
     """What a budget run did, from its run directory: rates over the whole run and its evaluations."""
     import jax
 
-    from td3 import checkpoint, rundir
-    from td3.logs import read_csv
+    from td3.store import checkpoint, rundir
+    from td3.store.logs import read_csv
 
     record = rundir.read_config(run_dir)
     groups, meta = checkpoint.load(run_dir / "checkpoints", only=("state",))
@@ -172,7 +174,7 @@ def machine() -> dict[str, Any]:
 
 
 def parse_sets(pairs: list[str]) -> dict[str, Any]:
-    from td3.config import parse_overrides
+    from td3.agent.config import parse_overrides
 
     return parse_overrides(pairs)
 

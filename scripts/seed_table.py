@@ -7,7 +7,7 @@ Every run directory below the given folders (plain runs and sweeps alike) is gro
 early run and a longer later one) counts once, by its longest run. Per group, from each run's eval.csv:
 
 - at 500k and at 1M: each seed's evaluation return, and the mean over the seeds that got there with its
-  95% Student-t interval (td3.stats.t_interval; none for one seed);
+  95% Student-t interval (td3.use.stats.t_interval; none for one seed);
 - "last 5 <= 500k": per seed the mean of its last five evaluations up to 500k (480k-500k), the measure
   the bfloat16 decision of issue 15 is taken on, and the mean over seeds with its interval;
 - the paper's statistic: the max over evaluation steps <= 1M of the mean over the seeds that reached
@@ -30,8 +30,8 @@ from pathlib import Path
 import numpy as np
 
 from td3.errors import TD3Error
-from td3.plot import Run, find_runs, read_run
-from td3.stats import best_mean, t_interval
+from td3.use.plot import Run, find_runs, read_run
+from td3.use.stats import best_mean, t_interval
 
 # Fujimoto et al. 2018: Table 1 (max over evaluations of the mean over 10 seeds, 1M steps, v1 envs,
 # mean +- std over seeds) and the mean of the authors' published curves at 500k steps.

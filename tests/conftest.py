@@ -30,7 +30,7 @@ def pytest_configure(config: pytest.Config) -> None:
 def missing(item: pytest.Item) -> str | None:
     """What ``item`` needs that this machine lacks, as a reason naming the install; None if nothing."""
     if item.get_closest_marker("needs_render") is not None:
-        from td3.video import renderer_problem
+        from td3.use.video import renderer_problem
 
         problem = renderer_problem()
         if problem is not None:

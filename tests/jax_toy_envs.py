@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from td3.config import TD3Config
+from td3.agent.config import TD3Config
 
 
 class ToyState(struct.PyTreeNode):

@@ -49,7 +49,7 @@ def test_train_writes_the_run_directory(tmp_path) -> None:
 
 
 def test_help_documents_every_field_with_its_default() -> None:
-    from td3.config import field_help
+    from td3.agent.config import field_help
 
     result = runner.invoke(app, ["train", "--help"], terminal_width=140)
     assert result.exit_code == 0

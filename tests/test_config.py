@@ -2,7 +2,7 @@
 
 import pytest
 
-from td3.config import PRESETS, TD3Config, parse_overrides, preset
+from td3.agent.config import PRESETS, TD3Config, parse_overrides, preset
 from td3.errors import ConfigError
 
 

@@ -6,7 +6,7 @@ import pytest
 from gymnasium.wrappers import RescaleAction
 from toy_envs import RecordingEnv, SpaceEnv
 
-from td3.envs import make_env
+from td3.envs.make import make_env
 from td3.errors import EnvError
 
 BOX = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)

@@ -17,8 +17,8 @@ from typer.testing import CliRunner
 
 import td3
 from td3.cli import app
-from td3.evaluate import EVAL_BATCH, evaluate_run
-from td3.export import NumpyPolicy, actor_layers, numpy_policy, read_metadata
+from td3.use.evaluate import EVAL_BATCH, evaluate_run
+from td3.use.export import NumpyPolicy, actor_layers, numpy_policy, read_metadata
 
 needs_ort = pytest.mark.needs_module("onnxruntime", 'the extra: pip install -e ".[export]"')
 needs_onnx = pytest.mark.needs_module("onnx", 'the extra: pip install -e ".[export]"')
@@ -231,7 +231,7 @@ def test_a_bfloat16_run_exports_its_float32_weights(bf16_run, tmp_path) -> None:
     # the float32 forward pass of the same weights...
     import jax
 
-    from td3.networks import act_on_host
+    from td3.agent.networks import act_on_host
 
     f32 = act_on_host(jax.device_get(policy.actor), obs) * (policy.high - policy.low) / 2
     f32 += (policy.high + policy.low) / 2

@@ -13,13 +13,14 @@ import optax
 import pytest
 from jax_toy_envs import ConstantEnv, CounterEnv, toy_config
 
-from td3 import checkpoint, vector
-from td3.config import TD3Config, parse_overrides, preset
+from td3.agent.config import TD3Config, parse_overrides, preset
+from td3.agent.normalize import STD_EPS, ObsNorm
+from td3.agent.update import TD3, Batch
+from td3.envs.native import AutoReset
 from td3.errors import ConfigError
-from td3.jax_envs import AutoReset
-from td3.normalize import STD_EPS, ObsNorm
-from td3.policy import load
-from td3.update import TD3, Batch
+from td3.store import checkpoint
+from td3.training import vector
+from td3.use.policy import load
 
 
 def c51(**changes) -> TD3Config:
@@ -211,7 +212,7 @@ def test_resume_is_exact_with_the_whole_recipe(tmp_path: Path) -> None:
 
 
 def test_export_carries_the_observation_statistics(tmp_path: Path) -> None:
-    from td3.export import export, numpy_policy
+    from td3.use.export import export, numpy_policy
 
     result = vector.train(
         CounterEnv(), _recipe(), steps=400, out=tmp_path / "r", episode_length=10, progress=False
@@ -227,7 +228,7 @@ def test_export_carries_the_observation_statistics(tmp_path: Path) -> None:
 def test_onnx_export_standardizes_inside_the_graph(tmp_path: Path) -> None:
     import onnxruntime
 
-    from td3.export import export
+    from td3.use.export import export
 
     result = vector.train(
         CounterEnv(), _recipe(), steps=400, out=tmp_path / "r", episode_length=10, progress=False
@@ -242,7 +243,7 @@ def test_onnx_export_standardizes_inside_the_graph(tmp_path: Path) -> None:
 
 
 def test_classic_loop_refuses_vector_only_settings(tmp_path: Path) -> None:
-    from td3.loop import train
+    from td3.training.classic import train
 
     for field, value in (("normalize_obs", True), ("expl_noise_max", 0.3), ("n_step", 3)):
         with pytest.raises(ConfigError, match=f"{field}=.* needs the vectorized loop"):

@@ -19,12 +19,12 @@ import pytest
 from tiny_pendulum import STEPS, actor, eval_rows, tiny
 
 import td3
-import td3.checkpoint
-import td3.logs
+import td3.store.checkpoint
+import td3.store.logs
+from td3.agent.replay import ReplayBuffer
 from td3.errors import MemoryLimitError, RunDirError, WriteError
-from td3.logs import CsvLog
-from td3.memory import RESERVE_BYTES, available_bytes, check_buffer
-from td3.replay import ReplayBuffer
+from td3.store.logs import CsvLog
+from td3.training.memory import RESERVE_BYTES, available_bytes, check_buffer
 
 
 def _status(run: Path) -> dict:
@@ -60,7 +60,7 @@ def test_no_space_during_a_checkpoint(tmp_path, straight, monkeypatch) -> None:
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
         return savez(file, **arrays)
 
-    monkeypatch.setattr(td3.checkpoint.np, "savez", fills_up)
+    monkeypatch.setattr(td3.store.checkpoint.np, "savez", fills_up)
     run = tmp_path / "run"
     with pytest.raises(WriteError) as err:
         td3.train("Pendulum-v1", tiny(), steps=STEPS, seed=4, out=run, progress=False)
@@ -73,7 +73,7 @@ def test_no_space_during_a_checkpoint(tmp_path, straight, monkeypatch) -> None:
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["latest", "step_000000600"]
     assert _status(run) == {**_status(run), "status": "failed", "step": STEPS, "message": message}
     assert [r[0] for r in eval_rows(run)][-1] == str(STEPS)  # the logs ran ahead of the checkpoint ...
-    monkeypatch.setattr(td3.checkpoint.np, "savez", savez)
+    monkeypatch.setattr(td3.store.checkpoint.np, "savez", savez)
     _assert_resumes_exactly(run, straight)  # ... and resume cuts them back to it
 
 
@@ -86,7 +86,7 @@ def test_no_space_on_the_command_line(tmp_path, monkeypatch) -> None:
     def full(*_args, **_kwargs):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
-    monkeypatch.setattr(td3.checkpoint.np, "savez", full)
+    monkeypatch.setattr(td3.store.checkpoint.np, "savez", full)
     run = tmp_path / "run"
     sets = ["hidden_sizes=16,16", "start_steps=100", "batch_size=32", "eval_every=200", "eval_episodes=1"]
     args = ["train", "Pendulum-v1", "--steps", "200", "--out", str(run), "--no-video"]
@@ -109,13 +109,15 @@ def test_a_row_that_cannot_be_appended_is_not_torn(tmp_path, monkeypatch) -> Non
         real_write(fd, data[: len(data) // 2])  # the disk took half the row ...
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))  # ... then ran out
 
-    monkeypatch.setattr(td3.logs.os, "write", half_then_full)
+    monkeypatch.setattr(td3.store.logs.os, "write", half_then_full)
     with pytest.raises(WriteError, match=r"could not write .*eval\.csv: No space left on device$"):
         log.write(2, "0.25")
-    monkeypatch.setattr(td3.logs.os, "write", lambda fd, data: real_write(fd, data[:3]))  # a short write
+    monkeypatch.setattr(
+        td3.store.logs.os, "write", lambda fd, data: real_write(fd, data[:3])
+    )  # a short write
     with pytest.raises(WriteError, match="No space left on device"):
         log.write(3, "0.125")
-    monkeypatch.setattr(td3.logs.os, "write", real_write)
+    monkeypatch.setattr(td3.store.logs.os, "write", real_write)
     assert (tmp_path / "eval.csv").read_bytes() == before
     log.write(4, "1")
     log.close()
@@ -123,7 +125,7 @@ def test_a_row_that_cannot_be_appended_is_not_torn(tmp_path, monkeypatch) -> Non
 
 
 def test_a_failed_status_write_leaves_no_temp_file(tmp_path, monkeypatch) -> None:
-    from td3 import rundir
+    from td3.store import rundir
 
     rundir.set_status(tmp_path, "running", 5)
     before = (tmp_path / "status.json").read_bytes()
@@ -140,7 +142,7 @@ def test_a_failed_status_write_leaves_no_temp_file(tmp_path, monkeypatch) -> Non
 
 def test_tensorboard_thread_failure_is_raised_in_the_loop(tmp_path) -> None:
     """An OSError in tensorboardX's writer thread is kept and raised by the next check, once."""
-    logger = td3.logs.RunLogger(tmp_path)
+    logger = td3.store.logs.RunLogger(tmp_path)
     guard = logger._events
     assert guard is not None, "tensorboardX's writer layout changed: the guard could not be installed"
 
@@ -273,7 +275,7 @@ def test_buffer_larger_than_the_run_is_fine(tmp_path) -> None:
     run = tmp_path / "run"
     td3.train("Pendulum-v1", tiny(buffer_size=100_000), steps=600, out=run, progress=False)
     assert _status(run)["status"] == "complete"
-    groups, _ = td3.checkpoint.load(run / "checkpoints")
+    groups, _ = td3.store.checkpoint.load(run / "checkpoints")
     assert groups["replay"]["action"].shape == (600, 1)
 
 

@@ -1,4 +1,4 @@
-"""The Gymnasium bridge (td3.jax_gym): a JAX env stepped one at a time by the classic loop.
+"""The Gymnasium bridge (td3.envs.bridge): a JAX env stepped one at a time by the classic loop.
 
 The logic is tested on the toy JAX envs (compiled in seconds); one test loads a Playground task.
 """
@@ -17,8 +17,8 @@ from jax_toy_envs import ConstantEnv, CounterEnv, ToyState
 from tiny_pendulum import InterruptAt
 
 import td3
-from td3 import jax_gym
-from td3.envs import make_env, space_info
+from td3.envs import bridge as jax_gym
+from td3.envs.make import make_env, space_info
 from td3.errors import EnvError
 
 
@@ -184,3 +184,31 @@ def test_playground_task_through_the_cli(tmp_path) -> None:
     again = CliRunner().invoke(app, ["eval", str(out), "--episodes", "1"])
     assert again.exit_code == 0, again.output
     assert again.output == result.output
+
+
+@pytest.mark.needs_module("mujoco_playground", 'the extra: pip install -e ".[playground]"')
+def test_a_playground_gym_env_is_a_good_gymnasium_citizen() -> None:
+    """Its spec rebuilds it (gymnasium.make by spec and by id, spec.make()), and Gymnasium's own
+    check_env passes; the only warnings are those a MuJoCo task gets too (unbounded observations) and
+    that check_env was handed a wrapped env. Same task as the test above: no second compile."""
+    import warnings
+
+    from gymnasium.utils.env_checker import check_env
+
+    env = make_env("playground-gym:PendulumSwingup")
+    spec = env.spec
+    assert (spec.id, spec.kwargs, spec.max_episode_steps) == (
+        "playground/PendulumSwingup-v0",
+        {"task": "PendulumSwingup"},
+        1000,
+    )
+    by_spec, by_id, remade = gym.make(spec), gym.make(spec.id), spec.make()
+    for other in (by_spec, by_id, remade):
+        assert other.unwrapped.env is env.unwrapped.env  # one env object per task: one compile
+        np.testing.assert_array_equal(other.reset(seed=3)[0], env.reset(seed=3)[0])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped)
+        check_env(by_spec)
+    allowed = ("minimum value is -infinity", "maximum value is infinity", "is different from the unwrapped")
+    assert [str(w.message) for w in caught if not any(a in str(w.message) for a in allowed)] == []

@@ -5,10 +5,10 @@ import json
 import pytest
 from typer.testing import CliRunner
 
-from td3 import parallel
 from td3.cli import app
 from td3.errors import ConfigError
-from td3.parallel import parse_seeds
+from td3.training import parallel
+from td3.training.parallel import parse_seeds
 
 
 def test_parse_seeds() -> None:

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from td3.errors import ConfigError, RunDirError
-from td3.plot import curve, format_steps, plot_runs, read_run, t975
-from td3.rundir import RUN_FORMAT
+from td3.store.rundir import RUN_FORMAT
+from td3.use.plot import curve, format_steps, plot_runs, read_run, t975
 
 STEPS = [5000 * i for i in range(1, 41)]  # 5k .. 200k
 
@@ -141,8 +141,8 @@ def test_bad_input(tmp_path: Path) -> None:
 
 
 def test_setting_label_names_the_fields_changed_from_the_preset() -> None:
-    from td3.config import preset
-    from td3.plot import setting_label
+    from td3.agent.config import preset
+    from td3.use.plot import setting_label
 
     def record(env: str, name: str, **changes) -> dict:
         config = preset(name, env).to_dict() | changes
@@ -160,7 +160,7 @@ def test_setting_label_names_the_fields_changed_from_the_preset() -> None:
 
 
 def _with_config(run: Path, **changes) -> Path:
-    from td3.config import preset
+    from td3.agent.config import preset
 
     record = json.loads((run / "config.json").read_text())
     record["config"] = preset("fujimoto", record["env_id"]).to_dict() | changes
@@ -193,7 +193,7 @@ def test_long_labels_go_below_the_axes_inside_the_figure(tmp_path: Path, monkeyp
 
 
 def test_max_step_cuts_every_run(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import td3.plot as plot
+    import td3.use.plot as plot
 
     seen: list[np.ndarray] = []
     real_curve = plot.curve
@@ -218,7 +218,7 @@ def _timed_run(root: Path, name: str, seed: int, rows: list[tuple[int, float, fl
 def test_wall_clock_axis_holds_each_run_latest_evaluation(tmp_path: Path) -> None:
     """Against wall-clock time, each run counts with its latest evaluation by then: a fast and a slow
     seed of one setting, by hand; from when both had a first evaluation to when the first one ended."""
-    from td3.plot import wall_curve
+    from td3.use.plot import wall_curve
 
     fast = _timed_run(tmp_path, "fast", 0, [(0, 0.0, 1.0), (1000, 10.0, 2.0), (2000, 20.0, 3.0)])
     slow = _timed_run(tmp_path, "slow", 1, [(0, 2.0, 1.5), (1000, 4.0, 5.0)])

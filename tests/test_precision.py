@@ -9,9 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from td3.config import TD3Config
-from td3.networks import auto_matmul_dtype, cpu_has_bf16_matmul, matmul
-from td3.update import TD3, Batch
+from td3.agent.config import TD3Config
+from td3.agent.networks import auto_matmul_dtype, cpu_has_bf16_matmul, matmul
+from td3.agent.update import TD3, Batch
 
 EPS = 2.0**-10  # below bfloat16's spacing at 1 (2^-7): 1 + EPS rounds to 1, exact in float32
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from td3.replay import ReplayBuffer
+from td3.agent.replay import ReplayBuffer
 
 
 class PlainBuffer:

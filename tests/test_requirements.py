@@ -60,16 +60,16 @@ def test_require_all_turns_skips_into_failures(cases: pytest.Pytester, monkeypat
 
 
 def test_renderer_problem_names_the_install(monkeypatch: pytest.MonkeyPatch) -> None:
-    import td3.video
+    import td3.use.video
 
     monkeypatch.setenv("MUJOCO_GL", "osmesa")
-    monkeypatch.setattr(td3.video, "_loadable", lambda short: short != "OSMesa")
-    assert td3.video.renderer_problem() == (
+    monkeypatch.setattr(td3.use.video, "_loadable", lambda short: short != "OSMesa")
+    assert td3.use.video.renderer_problem() == (
         "headless rendering needs the OSMesa library, which is not installed: "
         "apt-get install libosmesa6 libgl1 (Debian/Ubuntu)"
     )
-    monkeypatch.setattr(td3.video, "_loadable", lambda short: True)
-    assert td3.video.renderer_problem() is None
+    monkeypatch.setattr(td3.use.video, "_loadable", lambda short: True)
+    assert td3.use.video.renderer_problem() is None
     monkeypatch.delenv("MUJOCO_GL")  # unset means OSMesa, as configure_headless chooses
-    monkeypatch.setattr(td3.video, "_loadable", lambda short: False)
-    assert "OSMesa" in td3.video.renderer_problem()
+    monkeypatch.setattr(td3.use.video, "_loadable", lambda short: False)
+    assert "OSMesa" in td3.use.video.renderer_problem()

@@ -16,8 +16,8 @@ import tiny_pendulum
 from tiny_pendulum import InterruptAt
 
 import td3
-from td3 import checkpoint
 from td3.errors import CheckpointError, RunDirError
+from td3.store import checkpoint
 
 
 def tiny(**changes) -> td3.TD3Config:
@@ -218,7 +218,7 @@ def test_load_reads_only_the_networks(finished_run) -> None:
 
 def test_an_episode_return_does_not_depend_on_how_many_are_asked(finished_run) -> None:
     """Every policy call has the same batch shape, so episode i is the same in td3 eval --episodes 1 and 3."""
-    from td3.evaluate import evaluate_run
+    from td3.use.evaluate import evaluate_run
 
     one, _, _ = evaluate_run(finished_run, episodes=1, seed=50)
     three, _, _ = evaluate_run(finished_run, episodes=3, seed=50)

@@ -7,9 +7,9 @@ import pytest
 from toy_envs import RecordingEnv
 
 import td3
-from td3.loop import _update_round
-from td3.networks import act_on_host
-from td3.update import TD3, Batch
+from td3.agent.networks import act_on_host
+from td3.agent.update import TD3, Batch
+from td3.training.classic import _update_round
 
 
 def tiny(**changes) -> td3.TD3Config:

@@ -171,7 +171,7 @@ def summary_rows(out: Path) -> dict[tuple[str, str], dict[str, str]]:
 @pytest.fixture(scope="module")
 def grid_sweep(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, object, float]]:
     """A 2-setting x 2-seed sweep on local Ray, through the Python API; (DIR, summary, seconds)."""
-    from td3.sweep import sweep
+    from td3.sweeps.driver import sweep
 
     out = tmp_path_factory.mktemp("grid") / "sweep"
     tag = tempfile.mkdtemp(prefix="td3ray", dir="/tmp")
@@ -249,7 +249,7 @@ def test_grid_sweep_trials_run_in_fresh_pinned_processes(grid_sweep) -> None:
 
 
 def test_plot_draws_one_line_per_setting(grid_sweep, monkeypatch: pytest.MonkeyPatch) -> None:
-    from td3 import plot
+    from td3.use import plot
 
     out, _, _ = grid_sweep
     drawn = []

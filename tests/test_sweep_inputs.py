@@ -9,10 +9,11 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from td3 import rundir
 from td3.cli import app
 from td3.errors import ConfigError
-from td3.sweep import RAY_MISSING, SPEC_FILE, SWEEP_FORMAT, parse_grid, parse_samples, plan, unfinished
+from td3.store import rundir
+from td3.sweeps.driver import unfinished
+from td3.sweeps.plan import RAY_MISSING, SPEC_FILE, SWEEP_FORMAT, parse_grid, parse_samples, plan
 
 runner = CliRunner()
 
@@ -173,7 +174,7 @@ def test_trials_take_free_cores_wait_for_one_and_never_go_unpinned(tmp_path: Pat
     import subprocess
 
     code = (
-        "import os, sys, time; from td3.sweep import _claim_cores; "
+        "import os, sys, time; from td3.sweeps.trial import _claim_cores; "
         "got = _claim_cores(1, wait_s=float(sys.argv[1])); "
         "print(','.join(map(str, got)), sorted(os.sched_getaffinity(0)) == got, flush=True); "
         "time.sleep(float(sys.argv[2]))"

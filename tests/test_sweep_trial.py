@@ -5,7 +5,6 @@ disk fills up, and when its env cannot be made on its node."""
 from __future__ import annotations
 
 import errno
-import importlib
 import json
 import os
 import sys
@@ -18,11 +17,12 @@ import pytest
 from tiny_pendulum import FIELDS, STEPS, actor, eval_rows
 
 import td3
-import td3.checkpoint
-import td3.rundir
-from td3.rundir import write_json_atomic
-
-sweep = importlib.import_module("td3.sweep")  # the module; td3.sweep is also the function
+import td3.store.checkpoint
+import td3.store.rundir
+from td3.store.rundir import write_json_atomic
+from td3.sweeps import trial as sweep  # the trial's module (td3.sweep is the function)
+from td3.sweeps.driver import unfinished
+from td3.sweeps.plan import SPEC_FILE, SWEEP_FORMAT
 
 SEED = 4
 
@@ -46,13 +46,13 @@ def trial(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> tuple[Path, dict, 
     """A one-trial sweep folder, Tune faked, and every status.json the trial writes, in order."""
     monkeypatch.setattr(sweep, "_claim_cores", lambda n: [])  # leave this process's affinity alone
     written: list[tuple[str, int, str]] = []
-    set_status = td3.rundir.set_status
+    set_status = td3.store.rundir.set_status
 
     def recording(path: Path, status: str, step: int, message: str = "") -> None:
         written.append((status, step, message))
         set_status(path, status, step, message)
 
-    monkeypatch.setattr(td3.rundir, "set_status", recording)
+    monkeypatch.setattr(td3.store.rundir, "set_status", recording)
     overrides = {k: list(v) if isinstance(v, tuple) else v for k, v in FIELDS.items()}
     spec = {
         "env": "Pendulum-v1",
@@ -63,7 +63,7 @@ def trial(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> tuple[Path, dict, 
     }
     out = tmp_path / "sweep"
     out.mkdir()
-    write_json_atomic(out / sweep.SPEC_FILE, {"format": sweep.SWEEP_FORMAT, "steps": STEPS, "trials": [spec]})
+    write_json_atomic(out / SPEC_FILE, {"format": SWEEP_FORMAT, "steps": STEPS, "trials": [spec]})
     config = {"trial": {**spec, "out": str(out), "preset": "fujimoto", "steps": STEPS, "cpus": 1}}
     return out / spec["dir"], config, written
 
@@ -91,19 +91,19 @@ def test_a_scheduler_stop_is_written_once_and_first(trial, monkeypatch: pytest.M
     run, config, written = trial
     tune = fake_tune(monkeypatch, stop_at=900)
     with pytest.raises(SystemExit) as stop:
-        sweep._trial_main(config)
+        sweep.trial_main(config)
     assert stop.value.code == 0  # Tune's graceful exit
     assert ends(written) == [("interrupted", 900, "stopped early by the sweep's scheduler at step 900")]
     assert [r["step"] for r in tune.reports] == [0, 300, 600, 900]
     assert [int(r[0]) for r in eval_rows(run)[1:]][-1] == 900
-    assert sweep.unfinished(run.parents[2]) == []  # final: --resume leaves it alone
+    assert unfinished(run.parents[2]) == []  # final: --resume leaves it alone
 
 
 def test_a_stop_at_the_final_checkpoint_is_complete(trial, straight, monkeypatch: pytest.MonkeyPatch) -> None:
     run, config, written = trial
     fake_tune(monkeypatch, stop_at=STEPS)  # ASHA stops every trial that reaches max_t
     with pytest.raises(SystemExit):
-        sweep._trial_main(config)
+        sweep.trial_main(config)
     assert ends(written) == [("complete", STEPS, "")]
     np.testing.assert_array_equal(actor(run), actor(straight))
     assert eval_rows(run) == eval_rows(straight)
@@ -120,15 +120,15 @@ def test_a_full_disk_leaves_the_trial_for_resume(trial, straight, monkeypatch: p
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
         return savez(file, **arrays)
 
-    monkeypatch.setattr(td3.checkpoint.np, "savez", fills_up)
-    sweep._trial_main(config)  # ends the trial, no exception for Tune to retry on now
+    monkeypatch.setattr(td3.store.checkpoint.np, "savez", fills_up)
+    sweep.trial_main(config)  # ends the trial, no exception for Tune to retry on now
     status = json.loads((run / "status.json").read_text())
     assert status["status"] == "interrupted" and status["step"] == STEPS
     assert status["message"].startswith(f"WriteError: could not write {run}/checkpoints/tmp_{STEPS:09d}/")
-    assert [t["dir"] for t in sweep.unfinished(run.parents[2])] == ["P/custom/s4"]
-    monkeypatch.setattr(td3.checkpoint.np, "savez", savez)
-    sweep._trial_main(config)  # what --resume runs: the trial from its checkpoint at 600
-    assert ends(written)[-1] == ("complete", STEPS, "") and sweep.unfinished(run.parents[2]) == []
+    assert [t["dir"] for t in unfinished(run.parents[2])] == ["P/custom/s4"]
+    monkeypatch.setattr(td3.store.checkpoint.np, "savez", savez)
+    sweep.trial_main(config)  # what --resume runs: the trial from its checkpoint at 600
+    assert ends(written)[-1] == ("complete", STEPS, "") and unfinished(run.parents[2]) == []
     assert td3.load(run).config == td3.load(straight).config
     np.testing.assert_array_equal(actor(run), actor(straight))
     assert eval_rows(run) == eval_rows(straight)
@@ -149,9 +149,7 @@ def test_a_trial_whose_env_cannot_be_made_on_its_node_fails_with_its_reason(
         "overrides": {},
         "dir": "NoSuchEnv-v9/fujimoto/s0",
     }
-    sweep._trial_main(
-        {"trial": {**spec, "out": str(tmp_path), "preset": "fujimoto", "steps": 100, "cpus": 1}}
-    )
+    sweep.trial_main({"trial": {**spec, "out": str(tmp_path), "preset": "fujimoto", "steps": 100, "cpus": 1}})
     status = json.loads((tmp_path / spec["dir"] / "status.json").read_text())
     assert status["status"] == "failed" and status["message"].startswith(
         "EnvError: unknown env id 'NoSuchEnv-v9'"

@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from td3.config import TD3Config
-from td3.update import TD3, Batch, TrainState
+from td3.agent.config import TD3Config
+from td3.agent.update import TD3, Batch, TrainState
 
 
 def _leaves_equal(a, b) -> bool:
@@ -174,7 +174,7 @@ def test_jit_and_eager_give_the_same_numbers() -> None:
 
 @pytest.mark.parametrize("preset_name", ["ddpg", "no-cdq", "no-tps", "no-dp", "paper"])
 def test_every_preset_runs_an_update(preset_name: str) -> None:
-    from td3.config import preset
+    from td3.agent.config import preset
 
     config = preset(preset_name).replace(hidden_sizes=(8,))
     agent = TD3(config, obs_dim=3, act_dim=2)

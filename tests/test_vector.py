@@ -12,12 +12,13 @@ import numpy as np
 import pytest
 from jax_toy_envs import ConstantEnv, CounterEnv, NanEnv, ToyState, toy_config
 
-from td3 import checkpoint, vector
-from td3.config import TD3Config
-from td3.device_replay import DeviceReplay
+from td3.agent.config import TD3Config
+from td3.agent.device_replay import DeviceReplay
+from td3.agent.update import TD3, Batch
+from td3.envs.native import AutoReset, strong
 from td3.errors import ConfigError, EnvError, NonFiniteError
-from td3.jax_envs import AutoReset, strong
-from td3.update import TD3, Batch
+from td3.store import checkpoint
+from td3.training import vector
 
 # -- auto-reset ----------------------------------------------------------------------------------
 
@@ -248,7 +249,7 @@ def test_playground_time_limit_stores_the_true_final_observation() -> None:
     not the reset one Playground's training wrapper puts there (its issue #305), and the target bootstraps.
     PendulumSwingup: the DM Control task that compiles fastest here (CheetahRun's MJX step takes ~6x as
     long to compile, for the same check)."""
-    from td3.jax_envs import make_jax_env
+    from td3.envs.native import make_jax_env
 
     env, length = make_jax_env("playground:PendulumSwingup")
     assert length == 1000 and env.action_size == 1
@@ -276,7 +277,7 @@ def test_playground_time_limit_stores_the_true_final_observation() -> None:
 
 @PLAYGROUND
 def test_playground_unknown_task_names_the_close_ones() -> None:
-    from td3.jax_envs import make_jax_env
+    from td3.envs.native import make_jax_env
 
     with pytest.raises(EnvError, match="did you mean CheetahRun"):
         make_jax_env("playground:CheetaRun")

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 import td3
-from td3.envs import make_env
+from td3.envs.make import make_env
 from td3.errors import ConfigError, EnvError, RenderError, TD3Error
-from td3.video import record_video, write_video
+from td3.use.video import record_video, write_video
 
 # HalfCheetah never terminates, so max_steps (not a fall) decides the length and the frame count.
 ENV = "HalfCheetah-v5"
@@ -89,7 +89,7 @@ def test_video_frames(run_dir: Path, tmp_path: Path) -> None:
     first, last = frames[0].astype(np.float64), frames[MAX_STEPS].astype(np.float64)  # episode 0
     assert np.abs(first - last).mean() > 0.5, "the scene does not move"
 
-    from td3.video import frame_strip
+    from td3.use.video import frame_strip
 
     strip = decode_png(frame_strip(out, tmp_path / "strip.png", frames=4))
     assert strip.shape == (H, 4 * W, 3)  # four frames side by side
@@ -116,14 +116,14 @@ def _break_renderer(monkeypatch: pytest.MonkeyPatch, library_present: bool) -> N
     """MuJoCo's renderer raises what it raises without libOSMesa; the library looks present or not."""
     from gymnasium.envs.mujoco import mujoco_rendering
 
-    import td3.video
+    import td3.use.video
 
     def no_osmesa(self: object, *args: object, **kwargs: object) -> None:
         raise ImportError("Unable to load OpenGL library\nlibOSMesa.so: cannot open shared object file")
 
     monkeypatch.setenv("MUJOCO_GL", "osmesa")
     monkeypatch.setattr(mujoco_rendering.MujocoRenderer, "render", no_osmesa)
-    monkeypatch.setattr(td3.video, "_loadable", lambda short: library_present)
+    monkeypatch.setattr(td3.use.video, "_loadable", lambda short: library_present)
 
 
 @pytest.mark.needs_render

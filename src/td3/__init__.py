@@ -1,7 +1,21 @@
-"""td3: TD3 (Fujimoto et al. 2018) for Gymnasium continuous control, in JAX."""
+"""td3: TD3 (Fujimoto et al. 2018) for Gymnasium continuous control, in JAX.
 
-from td3 import export  # callable: td3.export(DIR, path); onnx is imported only when used
-from td3.config import PRESETS, TD3Config, preset
+The package's face: the names below are plain functions and classes of the subpackages, imported on
+first use (PEP 562), so ``import td3`` loads neither JAX nor Ray and nothing inside the package imports
+this file for a name. Where each lives:
+
+- ``td3.agent``: ``TD3Config``, ``preset``, ``PRESETS`` (and the update, networks, replay buffers);
+- ``td3.training``: ``train``, ``resume``, ``Hooks``, ``TrainResult`` (the classic and vectorized loops);
+- ``td3.use``: ``load``, ``Policy``, ``export``;
+- ``td3.sweeps``: ``sweep``, ``resume_sweep``, ``summarize``, ``Summary``;
+- ``td3.errors``: the errors td3 raises on purpose.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
 from td3.errors import (
     CheckpointError,
     ConfigError,
@@ -13,14 +27,47 @@ from td3.errors import (
     RunLockedError,
     TD3Error,
 )
-from td3.loop import Hooks, TrainResult, resume, train
-from td3.policy import Policy, load
+from td3.version import __version__
 
-# td3.sweep, the function (Ray is imported only when it runs); its module's other names import as
-# ``from td3.sweep import summarize``.
-from td3.sweep import Summary, resume_sweep, summarize, sweep
+if TYPE_CHECKING:
+    from td3.agent.config import PRESETS, TD3Config, preset
+    from td3.sweeps.driver import resume_sweep, sweep
+    from td3.sweeps.summary import Summary, summarize
+    from td3.training.classic import resume, train
+    from td3.training.lifecycle import Hooks, TrainResult
+    from td3.use.export import export
+    from td3.use.policy import Policy, load
 
-__version__ = "0.1.0"
+_WHERE = {
+    "PRESETS": "td3.agent.config",
+    "TD3Config": "td3.agent.config",
+    "preset": "td3.agent.config",
+    "Hooks": "td3.training.lifecycle",
+    "TrainResult": "td3.training.lifecycle",
+    "train": "td3.training.classic",
+    "resume": "td3.training.classic",
+    "Policy": "td3.use.policy",
+    "load": "td3.use.policy",
+    "export": "td3.use.export",
+    "sweep": "td3.sweeps.driver",
+    "resume_sweep": "td3.sweeps.driver",
+    "summarize": "td3.sweeps.summary",
+    "Summary": "td3.sweeps.summary",
+}
+
+
+def __getattr__(name: str) -> Any:
+    where = _WHERE.get(name)
+    if where is None:
+        raise AttributeError(f"module 'td3' has no attribute {name!r}")
+    value = getattr(importlib.import_module(where), name)
+    globals()[name] = value  # later lookups skip this function
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_WHERE])
+
 
 __all__ = [
     "PRESETS",
@@ -38,6 +85,7 @@ __all__ = [
     "TD3Config",
     "TD3Error",
     "TrainResult",
+    "__version__",
     "export",
     "load",
     "preset",

@@ -11,7 +11,7 @@ from typing import Annotated
 
 import typer
 
-from td3.config import PRESETS, field_help
+from td3.agent.config import PRESETS, field_help
 from td3.errors import TD3Error
 
 
@@ -85,10 +85,10 @@ def train(
 
     At the end the run directory also gets curve.png (the learning curve) and video.mp4.
     """
-    from td3.config import parse_overrides
-    from td3.config import preset as make_preset
-    from td3.loop import resume as resume_run
-    from td3.loop import train as train_run
+    from td3.agent.config import parse_overrides
+    from td3.agent.config import preset as make_preset
+    from td3.training.classic import resume as resume_run
+    from td3.training.classic import train as train_run
 
     with _user_errors():
         if resume is not None:
@@ -96,7 +96,7 @@ def train(
                 _usage_error("--resume continues a run as configured; drop ENV_ID, --set, --out and --seeds")
             vector_run = _is_vector_run(resume)
             if vector_run:
-                from td3.vector import resume as resume_run
+                from td3.training.vector import resume as resume_run
             renders = not vector_run and _renders(_recorded_env_id(resume))
             result = resume_run(resume, steps=steps, progress=not quiet)
         else:
@@ -106,7 +106,7 @@ def train(
             vector_run = env_id.startswith("playground:")
             renders = not vector_run and _renders(env_id)
             if vector_run:
-                from td3.vector import train as train_run
+                from td3.training.vector import train as train_run
             elif config.num_envs > 1:
                 _usage_error("num_envs > 1 needs a JAX-native env, e.g. playground:CheetahRun")
             if vector_run and seeds is not None:
@@ -134,22 +134,22 @@ def train(
 
 
 def _is_vector_run(run_dir: Path) -> bool:
-    """Whether ``run_dir`` was written by the vectorized loop (td3.vector)."""
-    from td3.rundir import read_config
-    from td3.vector import LOOP
+    """Whether ``run_dir`` was written by the vectorized loop (td3.training.vector)."""
+    from td3.store.rundir import read_config
+    from td3.training.vector import LOOP
 
     return read_config(run_dir).get("loop") == LOOP
 
 
 def _recorded_env_id(run_dir: Path) -> str | None:
-    from td3.rundir import read_config
+    from td3.store.rundir import read_config
 
     return read_config(run_dir).get("env_id")
 
 
 def _renders(env_id: str | None) -> bool:
     """Whether ``td3 train`` should end with a video: not for JAX-native envs, which have no renderer."""
-    from td3.envs import PLAYGROUND_GYM_PREFIX
+    from td3.envs.ids import PLAYGROUND_GYM_PREFIX
 
     return env_id is None or not env_id.startswith(PLAYGROUND_GYM_PREFIX)
 
@@ -157,8 +157,8 @@ def _renders(env_id: str | None) -> bool:
 def _finish(run_dir: Path, video: bool, quiet: bool) -> None:
     """The learning curve and a video of the finished run; a rendering problem is reported, not fatal."""
     from td3.errors import RenderError, WriteError
-    from td3.plot import plot_runs
-    from td3.video import record_video
+    from td3.use.plot import plot_runs
+    from td3.use.video import record_video
 
     try:
         path = plot_runs([run_dir], run_dir / "curve.png")
@@ -195,9 +195,9 @@ def _train_seeds(
     video: bool,
 ) -> int:
     """Start one ``td3 train`` per seed (validated here first, so bad input fails once, up front)."""
-    from td3.envs import make_env
-    from td3.parallel import parse_seeds, run_parallel
-    from td3.rundir import default_run_dir
+    from td3.envs.make import make_env
+    from td3.store.rundir import default_run_dir
+    from td3.training.parallel import parse_seeds, run_parallel
 
     make_env(env_id).close()
     job_list = []
@@ -275,9 +275,11 @@ def sweep(
     DIR/summary.csv: per setting, the final return's mean and 95% t-interval over seeds, the IQM, the
     paper's max over evaluations of the mean over seeds, wall time, failures and early stops.
     """
-    from td3.config import parse_overrides
-    from td3.sweep import parse_grid, parse_samples, resume_sweep, summarize
-    from td3.sweep import sweep as run_sweep
+    from td3.agent.config import parse_overrides
+    from td3.sweeps.driver import resume_sweep
+    from td3.sweeps.driver import sweep as run_sweep
+    from td3.sweeps.plan import parse_grid, parse_samples
+    from td3.sweeps.summary import summarize
 
     with _user_errors():
         if summary is not None or resume is not None:
@@ -327,7 +329,7 @@ def eval_(
     ] = 1000,
 ) -> None:
     """Evaluate a trained agent deterministically and print each episode's return."""
-    from td3.evaluate import evaluate_run
+    from td3.use.evaluate import evaluate_run
 
     with _user_errors():
         returns, lengths, step = evaluate_run(run_dir, episodes=episodes, seed=seed)
@@ -350,7 +352,7 @@ def video(
     ] = None,
 ) -> None:
     """Render the trained agent's deterministic episodes to an MP4 (headless: OSMesa on Linux)."""
-    from td3.video import frame_strip, record_video
+    from td3.use.video import frame_strip, record_video
 
     with _user_errors():
         path = record_video(
@@ -383,7 +385,7 @@ def plot(
     ] = "steps",
 ) -> None:
     """Plot evaluation return against steps (or wall-clock time): mean over seeds with a band across them."""
-    from td3.plot import plot_runs
+    from td3.use.plot import plot_runs
 
     with _user_errors():
         path = plot_runs(run_dirs, out, ref=ref, title=title, ref_label=ref_label, max_step=max_step, x=x)
@@ -407,7 +409,7 @@ def export_(
     Observation in, action out in the env's own units, float32, any batch size; the file carries the
     env id, spaces, checkpoint step and config digest. ONNX needs pip install -e ".[export]".
     """
-    from td3.export import export, infer_format
+    from td3.use.export import export, infer_format
 
     with _user_errors():
         fmt = infer_format(out if out is not None else "", format_)

@@ -11,11 +11,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from td3 import checkpoint, rundir
-from td3.config import TD3Config
+from td3.agent.config import TD3Config
+from td3.agent.normalize import ObsNorm
+from td3.agent.update import TD3, TrainState
 from td3.errors import CheckpointError
-from td3.normalize import ObsNorm
-from td3.update import TD3, TrainState
+from td3.store import checkpoint, rundir
 
 _act = jax.jit(TD3.policy, static_argnums=0)
 

@@ -20,9 +20,9 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from td3.envs import PLAYGROUND_PREFIX
+from td3.agent.update import Batch
+from td3.envs.ids import PLAYGROUND_PREFIX
 from td3.errors import EnvError
-from td3.update import Batch
 
 
 class JaxEnv(Protocol):
@@ -111,7 +111,7 @@ class AutoReset:
         """Every env reset from its own split of ``key``: one compiled call.
 
         Compiled, not run op by op, for three reasons (Playground, measured on the shared 2-core CPU):
-        it is faster (td3.vector.Vector.init for CheetahRun: 89 s instead of 280 s); its
+        it is faster (td3.training.vector.Vector.init for CheetahRun: 89 s instead of 280 s); its
         output is uncommitted throughout, where op by op mixes in committed arrays (the model's), so the
         chunk it is handed compiled a second time for the committed state it returns; and no buffer
         comes out twice (op by op, PendulumSwingup's qacc and qacc_smooth are one array), which the

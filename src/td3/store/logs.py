@@ -16,8 +16,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from td3 import rundir
 from td3.errors import write_error
+from td3.store import rundir
 
 EVAL_COLUMNS = ("step", "return_mean", "return_std", "return_min", "return_max", "episodes", "wall_s")
 EPISODE_COLUMNS = ("step", "return", "length")

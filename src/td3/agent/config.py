@@ -120,7 +120,7 @@ class TD3Config:
         """This config as a run uses it: ``matmul_dtype="auto"`` replaced by the dtype this machine gets."""
         if self.matmul_dtype != "auto":
             return self
-        from td3.networks import auto_matmul_dtype  # imports JAX: only when asked
+        from td3.agent.networks import auto_matmul_dtype  # imports JAX: only when asked
 
         return self.replace(matmul_dtype=auto_matmul_dtype())
 

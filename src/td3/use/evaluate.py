@@ -71,9 +71,10 @@ def evaluate_run(
     run_dir: str | Path, episodes: int = 10, seed: int = 1000
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """Deterministic returns and lengths of a run directory's latest checkpoint, and its step."""
-    from td3.envs import gym_env_id, make_env
+    from td3.envs.ids import gym_env_id
+    from td3.envs.make import make_env
     from td3.errors import EnvError
-    from td3.policy import load
+    from td3.use.policy import load
 
     loaded = load(run_dir)
     env_id = loaded.record.get("env_id")

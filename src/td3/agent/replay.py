@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from td3.update import Batch
+from td3.agent.update import Batch
 
 _ARRAYS = ("obs", "final_obs", "action", "reward", "terminated", "obs_row", "next_row")
 _COUNTERS = ("capacity", "pos", "size", "added", "finals")

@@ -18,8 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from td3 import rundir
 from td3.errors import ConfigError, EnvError, RenderError, TD3Error, write_error
+from td3.store import rundir
 
 BACKENDS = ("osmesa", "egl", "glfw")
 INSTALL_OSMESA = "apt-get install libosmesa6 libgl1 (Debian/Ubuntu)"
@@ -164,7 +164,7 @@ def _frame(env: Any, env_id: str) -> np.ndarray:
 
 
 def _make_render_env(env_id: str, width: int, height: int) -> Any:
-    from td3.envs import make_env
+    from td3.envs.make import make_env
 
     with _rendering(env_id):
         try:
@@ -205,8 +205,8 @@ def write_video(
     """Like ``record_video`` but returns what was written (frames, size, returns) and prints nothing."""
     import imageio.v2 as imageio
 
-    from td3.envs import gym_env_id
-    from td3.policy import load
+    from td3.envs.ids import gym_env_id
+    from td3.use.policy import load
 
     for name, value in (("episodes", episodes), ("width", width), ("height", height)):
         if not isinstance(value, int) or isinstance(value, bool) or value <= 0:

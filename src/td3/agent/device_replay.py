@@ -18,8 +18,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from td3.agent.update import Batch
 from td3.errors import ConfigError
-from td3.update import Batch
 
 
 class DeviceReplay(struct.PyTreeNode):

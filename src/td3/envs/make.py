@@ -16,24 +16,13 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.wrappers import FlattenObservation, RescaleAction
 
+from td3.envs.ids import PLAYGROUND_GYM_PREFIX, PLAYGROUND_PREFIX, gym_env_id
 from td3.errors import EnvError
 
 EnvLike = str | gym.Env | Callable[[], gym.Env]
 
 # Env ids registered by optional extras when their package is imported: id prefix -> (module, extra).
 _OPTIONAL_ENVS = {"Bullet": ("pybullet_envs_gymnasium", "pybullet")}
-# MuJoCo Playground's tasks: playground:CheetahRun for the vectorized loop (td3.vector, td3.jax_envs), and
-# playground-gym:CheetahRun, the same task as one Gymnasium env for the classic loop (td3.jax_gym).
-PLAYGROUND_PREFIX = "playground:"
-PLAYGROUND_GYM_PREFIX = "playground-gym:"
-
-
-def gym_env_id(env_id: str) -> str:
-    """The id of one Gymnasium env of ``env_id``'s task: ``playground:TASK`` -> ``playground-gym:TASK``;
-    any other id as it is (to evaluate a vectorized run one env at a time)."""
-    if env_id.startswith(PLAYGROUND_PREFIX):
-        return PLAYGROUND_GYM_PREFIX + env_id[len(PLAYGROUND_PREFIX) :]
-    return env_id
 
 
 def env_name(env: EnvLike) -> str:
@@ -101,7 +90,7 @@ def make_env(
     """An env ready for td3: spaces checked, actions in [-1, 1], observations flat float32.
 
     ``env`` is a Gymnasium id (``module:EnvId`` imports ``module`` first, as ``gymnasium.make``
-    does; ``playground-gym:TASK`` is MuJoCo Playground's task through td3.jax_gym), an ``Env``
+    does; ``playground-gym:TASK`` is MuJoCo Playground's task through td3.envs.bridge), an ``Env``
     instance (used as it is, so do not share it), or a zero-argument factory.
     ``make_kwargs`` (ids only) go to ``gymnasium.make``, e.g. ``{"width": 320, "height": 240}``
     for a MuJoCo env's ``rgb_array`` frames.
@@ -110,14 +99,14 @@ def make_env(
         raise EnvError("make_kwargs only apply to an env id; configure the Env instance or factory yourself")
     if isinstance(env, str) and env.startswith(PLAYGROUND_GYM_PREFIX):
         if render_mode or make_kwargs:
-            raise EnvError(f"{env} does not render (td3.jax_gym wraps the JAX env without a renderer)")
-        from td3 import jax_gym
+            raise EnvError(f"{env} does not render (td3.envs.bridge wraps the JAX env without a renderer)")
+        from td3.envs import bridge
 
-        base = jax_gym.make(env)
+        base = bridge.make(env)
     elif isinstance(env, str) and env.startswith(PLAYGROUND_PREFIX):
         raise EnvError(
-            f"{env} is a JAX-native env id for the vectorized loop (td3.vector.train); as one Gymnasium "
-            f"env for this loop use {gym_env_id(env)}"
+            f"{env} is a JAX-native env id for the vectorized loop (td3.training.vector.train); as one "
+            f"Gymnasium env for this loop use {gym_env_id(env)}"
         )
     elif isinstance(env, str):
         kwargs = dict(make_kwargs or {})

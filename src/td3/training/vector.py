@@ -18,7 +18,6 @@ as there, but K = ``updates_per_step`` of them follow each step of all N envs (F
 
 from __future__ import annotations
 
-import contextlib
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,17 +28,26 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from td3 import checkpoint, rundir
-from td3.config import TD3Config, preset
-from td3.device_replay import DeviceReplay
+from td3.agent.config import TD3Config, preset
+from td3.agent.device_replay import DeviceReplay
+from td3.agent.replay import ReplayBuffer
+from td3.agent.update import TD3, TrainState
+from td3.envs.native import AutoReset, VecState, make_jax_env
 from td3.errors import CheckpointError, ConfigError, EnvError, NonFiniteError
-from td3.jax_envs import AutoReset, VecState, make_jax_env
-from td3.logs import Progress, RunLogger
-from td3.loop import EVAL_SEED_OFFSET, Hooks, TrainResult, _StopFlag, check_steps_seed, end_status
-from td3.memory import check_buffer
-from td3.policy import train_state_from
-from td3.replay import ReplayBuffer
-from td3.update import TD3, TrainState
+from td3.store import checkpoint, rundir
+from td3.training.lifecycle import (
+    EVAL_SEED_OFFSET,
+    Hooks,
+    Session,
+    TrainResult,
+    check_steps_seed,
+    new_record,
+    read_record,
+    resume_run,
+    start,
+)
+from td3.training.memory import check_buffer
+from td3.use.policy import train_state_from
 
 LOOP = "vector"  # config.json's "loop" for runs of this module
 
@@ -268,22 +276,10 @@ def train(
     made, length, env_id, name = _resolve(env, episode_length, impl)
     envs = AutoReset(made, config.num_envs, length)
     run_dir = Path(out) if out is not None else rundir.default_run_dir(name, preset_name, seed)
-    record = {
-        "env_id": env_id,
-        "env_name": name,
-        "preset": preset_name,
-        "seed": seed,
-        "steps": steps,
-        "config": config.to_dict(),
-        "spaces": _spaces(envs),
-        "loop": LOOP,
-        "episode_length": length,
-        "impl": impl,
-    }
+    extra = {"loop": LOOP, "episode_length": length, "impl": impl}
+    record = new_record(env_id, name, preset_name, seed, steps, config, _spaces(envs), **extra)
     check_buffer(config.buffer_size, ReplayBuffer.row_bytes(envs.obs_dim, envs.act_dim))
-    with rundir.lock(run_dir):
-        rundir.create(run_dir, record)
-        return _Run(run_dir, record, config, envs, hooks).run(steps, None, progress)
+    return start(run_dir, record, lambda: VectorLoop(run_dir, record, config, envs), hooks, progress)
 
 
 def resume(
@@ -296,10 +292,9 @@ def resume(
 ) -> TrainResult:
     """Continue a vectorized run from its latest checkpoint; exact (the same bits as never stopping)."""
     run_dir = Path(run_dir)
-    record = rundir.read_config(run_dir)
+    record, config = read_record(run_dir)
     if record.get("loop") != LOOP:
         raise CheckpointError(f"{run_dir} is not a vectorized run; resume it with td3.resume")
-    config = TD3Config.from_dict(record["config"])
     length = int(record["episode_length"])
     if env is None:
         if record.get("env_id") is None:
@@ -310,38 +305,33 @@ def resume(
     envs = AutoReset(env, config.num_envs, length)
     if _spaces(envs) != record["spaces"]:
         raise CheckpointError(f"the env's spaces {_spaces(envs)} do not match the run's {record['spaces']}")
-    with rundir.lock(run_dir):
-        groups, meta = checkpoint.load(run_dir / "checkpoints")
-        target = steps if steps is not None else int(record["steps"])
-        if target < meta["step"]:
-            raise ConfigError(f"--steps {target} is below the checkpoint's step {meta['step']}")
-        record["steps"] = target
-        return _Run(run_dir, record, config, envs, hooks).run(target, (groups, meta), progress)
+    return resume_run(
+        run_dir, record, steps, lambda: VectorLoop(run_dir, record, config, envs), hooks, progress
+    )
 
 
-class _Run:
-    """One vectorized training run in one directory."""
+class VectorLoop:
+    """The vectorized loop's part of a run (td3.training.lifecycle drives it): chunks of iterations, each
+    compiled as one ``lax.scan``; between chunks the host only logs, evaluates and checkpoints."""
 
-    def __init__(
-        self, run_dir: Path, record: dict[str, Any], config: TD3Config, envs: AutoReset, hooks: Hooks | None
-    ) -> None:
-        self.run_dir, self.record, self.config, self.hooks = run_dir, record, config, hooks or Hooks()
+    def __init__(self, run_dir: Path, record: dict[str, Any], config: TD3Config, envs: AutoReset) -> None:
+        self.run_dir, self.config = run_dir, config
         self.seed = int(record["seed"])
         self.agent = TD3(config, envs.obs_dim, envs.act_dim)
         self.vector = Vector(self.agent, envs, config.eval_episodes)
         self.eval_key = jax.random.PRNGKey(self.seed + EVAL_SEED_OFFSET)
+        self.steps = int(record["steps"])
 
-    def _save(self, carry: Carry, elapsed: float, episodes: int) -> None:
-        groups = {
-            "state": checkpoint.tree_to_arrays(carry.train),  # what td3.load reads
-            "vector": checkpoint.tree_to_arrays(carry.replace(train=None)),
-        }
-        meta = {"loop": LOOP, "elapsed_s": elapsed, "episodes_done": episodes}
-        folder = checkpoint.save(self.run_dir / "checkpoints", int(carry.t), groups, meta)
-        if self.hooks.on_checkpoint is not None:
-            self.hooks.on_checkpoint(int(carry.t), folder)
+    def _committed(self, carry: Carry) -> Carry:
+        # Commit every leaf to the device, as the chunk's outputs are: with some leaves committed and
+        # others not (Playground's reset returns both), the first chunk's inputs differ from every later
+        # one's in committedness, which jit keys on, and the whole chunk compiled twice (minutes on a CPU).
+        return jax.device_put(carry, jax.devices()[0])
 
-    def _restore(self, groups: dict[str, dict[str, np.ndarray]], meta: dict[str, Any]) -> Carry:
+    def fresh(self) -> Carry:
+        return self._committed(self.vector.init(self.seed))
+
+    def restore(self, groups: dict[str, dict[str, np.ndarray]], meta: dict[str, Any]) -> Carry:
         template = self.vector.init(self.seed)
         train = train_state_from(self.agent, groups, self.run_dir)
         if "vector" not in groups or meta.get("loop") != LOOP:
@@ -350,101 +340,43 @@ class _Run:
         carry = jax.tree.map(jnp.asarray, rest).replace(train=train)
         if int(carry.t) != int(meta["step"]):
             raise CheckpointError(f"the checkpoint in {self.run_dir} is inconsistent (step {meta['step']})")
-        return carry
+        return self._committed(carry)
 
-    def run(self, steps: int, restored: Any, show: bool) -> TrainResult:
-        carry = self.vector.init(self.seed) if restored is None else self._restore(*restored)
-        # Commit every leaf to the device, as the chunk's outputs are: with some leaves committed and
-        # others not (Playground's reset returns both), the first chunk's inputs differ from every later
-        # one's in committedness, which jit keys on, and the whole chunk compiled twice (minutes on a CPU).
-        carry = jax.device_put(carry, jax.devices()[0])
-        elapsed0 = float(restored[1]["elapsed_s"]) if restored else 0.0
-        episodes = int(restored[1]["episodes_done"]) if restored else 0
+    def steps_done(self, carry: Carry) -> int:
+        return int(carry.t)
+
+    def train_state(self, carry: Carry) -> TrainState:
+        return carry.train
+
+    def save_groups(self, carry: Carry) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, Any]]:
+        groups = {
+            "state": checkpoint.tree_to_arrays(carry.train),  # what td3.load reads
+            "vector": checkpoint.tree_to_arrays(carry.replace(train=None)),
+        }
+        return groups, {"loop": LOOP}
+
+    def evaluate(self, carry: Carry) -> np.ndarray:
+        return np.asarray(_evaluate(self.vector, carry.train, self.eval_key), np.float64)
+
+    def advance(self, carry: Carry, until: int, session: Session) -> tuple[Carry, dict[str, float] | None]:
+        """One chunk. Chunks end at multiples of chunk_steps (and at the end), whichever session of the
+        run they belong to, so a resumed run compiles and runs the same chunks: ``until`` is not used."""
+        n = self.config.num_envs
         t = int(carry.t)
-        bar = Progress(steps, t, self.record["env_name"], enabled=show)
-        stop = _StopFlag()
-        logger = None
-        try:
-            if restored is not None:
-                rundir.write_json_atomic(self.run_dir / "config.json", self.record)
-            logger = RunLogger(self.run_dir, resume_step=t if restored is not None else None)
-            bar.message(f"run directory: {self.run_dir}")
-            with stop:
-                carry, last, episodes = self._loop(carry, steps, logger, bar, stop, elapsed0, episodes)
-            logger, closing = None, logger
-            closing.close()
-            t = int(carry.t)
-            if stop.raised:
-                rundir.set_status(self.run_dir, "interrupted", t, f"stopped by {stop.raised}")
-            else:
-                rundir.set_status(self.run_dir, "complete", t)
-        except BaseException as err:
-            if logger is not None:
-                with contextlib.suppress(OSError):
-                    logger.close()
-            ended = end_status(err)
-            if ended is not None:
-                with contextlib.suppress(OSError):
-                    rundir.set_status(self.run_dir, ended[0], t, ended[1])
-            raise
-        finally:
-            bar.close()
-        low, high = (np.asarray(self.record["spaces"][k], np.float32) for k in ("action_low", "action_high"))
-        return TrainResult(self.run_dir, self.agent, carry.train, t, last, low, high, bool(stop.raised))
-
-    def _loop(
-        self,
-        carry: Carry,
-        steps: int,
-        logger: RunLogger,
-        bar: Progress,
-        stop: _StopFlag,
-        elapsed0: float,
-        episodes: int,
-    ) -> tuple[Carry, np.ndarray, int]:
-        c, n = self.config, self.config.num_envs
-        per_chunk = chunk_steps(c)
-        t0 = time.perf_counter() - elapsed0
-        t = int(carry.t)
-        last = np.zeros(0)
-
-        def evaluation(step: int) -> np.ndarray:
-            returns = np.asarray(_evaluate(self.vector, carry.train, self.eval_key), np.float64)
-            logger.evaluation(step, returns, time.perf_counter() - t0)
-            bar.evaluated(step, float(returns.mean()), float(returns.std()))
-            if self.hooks.on_evaluation is not None:
-                self.hooks.on_evaluation(step, returns)
-            return returns
-
-        if t == 0:
-            last = evaluation(0)
-        while t < steps:
-            # Chunks end at multiples of chunk_steps (and at the end), whichever run they belong to.
-            end = min((t // per_chunk + 1) * per_chunk, -(-steps // n) * n)
-            tick = time.perf_counter()
-            carry, log = _chunk(self.vector, carry, (end - t) // n)
-            log = jax.device_get(log)
-            before, t = t, int(carry.t)
-            if not np.all(log.finite):
-                raise NonFiniteError(
-                    f"the environment returned a NaN or inf observation or reward between steps {before} "
-                    f"and {t}; fix the env and start again"
-                )
-            for i, j in zip(*np.nonzero(log.done), strict=True):
-                logger.episode(before + (i + 1) * n, float(log.ep_return[i, j]), int(log.ep_length[i, j]))
-                episodes += 1
-            rate = (t - before) / (time.perf_counter() - tick)
-            logger.scalars(t, {"perf/steps_per_s": rate, **_mean_metrics(log.metrics)})
-            rundir.set_status(self.run_dir, "running", t)
-            if t // c.eval_every > before // c.eval_every or t >= steps:
-                last = evaluation(t)
-            bar.advance(t)
-            crossed = c.checkpoint_every and t // c.checkpoint_every > before // c.checkpoint_every
-            if crossed or t >= steps or stop.raised:
-                self._save(carry, time.perf_counter() - t0, episodes)
-            if stop.raised:
-                break
-        return carry, last, episodes
+        end = min((t // chunk_steps(self.config) + 1) * chunk_steps(self.config), -(-self.steps // n) * n)
+        tick = time.perf_counter()
+        carry, log = _chunk(self.vector, carry, (end - t) // n)
+        log = jax.device_get(log)
+        before, t = t, int(carry.t)
+        if not np.all(log.finite):
+            raise NonFiniteError(
+                f"the environment returned a NaN or inf observation or reward between steps {before} "
+                f"and {t}; fix the env and start again"
+            )
+        for i, j in zip(*np.nonzero(log.done), strict=True):
+            session.episode(before + (i + 1) * n, float(log.ep_return[i, j]), int(log.ep_length[i, j]))
+        rate = (t - before) / (time.perf_counter() - tick)
+        return carry, {"perf/steps_per_s": rate, **_mean_metrics(log.metrics)}
 
 
 def _mean_metrics(metrics: dict[str, np.ndarray]) -> dict[str, float]:

@@ -20,10 +20,10 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from td3.config import TD3Config
-from td3.networks import Actor, Critics
-from td3.normalize import ObsNorm
-from td3.normalize import apply as normalize
+from td3.agent.config import TD3Config
+from td3.agent.networks import Actor, Critics
+from td3.agent.normalize import ObsNorm
+from td3.agent.normalize import apply as normalize
 
 Params = Any
 

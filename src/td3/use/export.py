@@ -18,7 +18,7 @@ with ``matmul_dtype=bfloat16`` holds float32 parameters; they are exported as th
 computes in float32, so its actions differ from ``td3.load``'s bfloat16 policy by bfloat16 rounding.
 
 onnx is imported only inside the functions that need it (the ``export`` extra), so ``import td3`` stays
-light. The module is callable: ``td3.export(DIR, path)`` is ``td3.export.export(DIR, path)``.
+light. The module is callable: ``td3.export(DIR, path)`` is ``td3.use.export.export(DIR, path)``.
 """
 
 from __future__ import annotations
@@ -26,8 +26,6 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import sys
-import types
 from dataclasses import dataclass, field
 from importlib import metadata as importlib_metadata
 from pathlib import Path
@@ -64,7 +62,7 @@ def _td3_version() -> str:
     try:
         return importlib_metadata.version("td3")
     except importlib_metadata.PackageNotFoundError:
-        from td3 import __version__
+        from td3.version import __version__
 
         return __version__
 
@@ -92,7 +90,7 @@ def actor_layers(run_dir: str | Path) -> tuple[list[tuple[np.ndarray, np.ndarray
     """The actor's (kernel, bias) per layer, float32 on the host, and the metadata of an export."""
     import jax
 
-    from td3.policy import load
+    from td3.use.policy import load
 
     loaded = load(run_dir)  # checks config.json and the checkpoint; raises RunDirError/CheckpointError
     params = jax.device_get(loaded.policy.actor)["params"]["MLP_0"]
@@ -130,7 +128,7 @@ def actor_layers(run_dir: str | Path) -> tuple[list[tuple[np.ndarray, np.ndarray
     }
     norm = loaded.policy.obs_norm
     if norm is not None:  # normalize_obs: the policy standardizes raw observations first
-        from td3.normalize import STD_EPS
+        from td3.agent.normalize import STD_EPS
 
         mean = np.asarray(norm.mean, np.float32)
         std = (np.sqrt(np.asarray(norm.var, np.float32)) + np.float32(STD_EPS)).astype(np.float32)
@@ -230,7 +228,7 @@ def _is_zip(path: Path) -> bool:
 
 def _write_atomic(path: Path, data: bytes | None = None, arrays: dict[str, np.ndarray] | None = None) -> None:
     """The model bytes or the npz of ``arrays``, written atomically: a kill never leaves a partial export."""
-    from td3.rundir import write_atomic
+    from td3.store.rundir import write_atomic
 
     if arrays is not None:
         buffer = io.BytesIO()
@@ -307,7 +305,7 @@ class NumpyPolicy:
 
     def normalized(self, obs: np.ndarray) -> np.ndarray:
         """The action in [-1, 1] (the tanh output)."""
-        from td3.networks import act_on_host
+        from td3.agent.networks import act_on_host
 
         obs = np.asarray(obs, np.float32)
         if self._mean is not None:
@@ -321,15 +319,3 @@ class NumpyPolicy:
 def numpy_policy(path: str | Path) -> NumpyPolicy:
     """The policy of an npz written by ``export(..., format="npz")``, run with numpy alone."""
     return NumpyPolicy(path)
-
-
-class _CallableModule(types.ModuleType):
-    """Lets ``td3.export(DIR, path)`` call ``export`` while ``td3.export.numpy_policy`` stays reachable."""
-
-    def __call__(
-        self, run_dir: str | Path, path: str | Path, format: str | None = None, *, force: bool = False
-    ) -> Exported:
-        return export(run_dir, path, format, force=force)
-
-
-sys.modules[__name__].__class__ = _CallableModule

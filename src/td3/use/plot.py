@@ -23,9 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from td3 import rundir, stats
-from td3.config import preset
+from td3.agent.config import preset
 from td3.errors import ConfigError, RunDirError, TD3Error, write_error
+from td3.store import rundir
+from td3.use import stats
 
 # Fields that change what is logged or saved, not what is learned: runs differing only here are one setting.
 _BOOKKEEPING = ("checkpoint_every", "log_every")

@@ -1,9 +1,9 @@
-"""One JAX-native env as a ``gymnasium.Env``, so the classic loop (td3.loop) can train on it.
+"""One JAX-native env as a ``gymnasium.Env``, so the classic loop (td3.training.classic) can train on it.
 
 ``td3 train playground-gym:CheetahRun`` runs the classic single-env loop on MuJoCo Playground's task
 through this bridge, for a comparison with the vectorized loop (``playground:CheetahRun``) on the same
 task. The env is any object with ``reset(key)``, ``step(state, action)`` and ``action_size`` (see
-td3.jax_envs); its state stays on the device between steps, and only the observation, reward and
+td3.envs.native); its state stays on the device between steps, and only the observation, reward and
 ``done`` come to the host.
 
 - Spaces: observations a float32 Box (-inf, inf), actions a Box [-1, 1] (Playground's DM Control Suite
@@ -29,9 +29,9 @@ import numpy as np
 from gymnasium.envs.registration import EnvSpec
 from gymnasium.wrappers import TimeLimit
 
-from td3.envs import PLAYGROUND_GYM_PREFIX
+from td3.envs.ids import PLAYGROUND_GYM_PREFIX
+from td3.envs.native import check_jax_env, load_playground, strong
 from td3.errors import EnvError
-from td3.jax_envs import check_jax_env, load_playground, strong
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -56,8 +56,9 @@ class JaxGymEnv(gym.Env):
         self.env = env  # hashable (by identity unless it defines equality): the jitted functions' key
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (int(env.action_size),), np.float32)
-        name = env_id or type(env).__name__
-        self.spec = EnvSpec(id=name, entry_point="td3.jax_gym:JaxGymEnv")
+        # A registered task's spec is set by gymnasium.make (see register); a JAX env wrapped by hand keeps
+        # this one, which names it but cannot rebuild it (the env object is not in it).
+        self.spec = EnvSpec(id=env_id or type(env).__name__, entry_point=f"{__name__}:JaxGymEnv")
         self._state: Any = None
 
     def reset(
@@ -92,9 +93,47 @@ def _load(task: str, env_id: str) -> tuple[Any, int]:
     return load_playground(task, "jax", env_id)
 
 
+GYM_NAMESPACE = "playground"  # Gymnasium's ids of the tasks: playground/CheetahRun-v0
+
+
+def gym_id(task: str) -> str:
+    """Gymnasium's id of a Playground task, e.g. ``playground/CheetahRun-v0``."""
+    return f"{GYM_NAMESPACE}/{task}-v0"
+
+
+def task_env(task: str) -> JaxGymEnv:
+    """The Gymnasium entry point of every registered task: the JAX env as a ``gymnasium.Env`` (the time
+    limit comes from the spec's ``max_episode_steps``, which ``gymnasium.make`` turns into TimeLimit)."""
+    env, _ = _load(task, PLAYGROUND_GYM_PREFIX + task)
+    return JaxGymEnv(env, gym_id(task))
+
+
+def register(task: str) -> str:
+    """Register ``task`` with Gymnasium (once per process) and return its id; EnvError for an unknown task.
+
+    The spec names ``task_env`` and the task, so ``gymnasium.make(env.spec)``, ``env.spec.make()`` and
+    Gymnasium's ``check_env`` rebuild the env from it.
+    """
+    _, length = _load(task, PLAYGROUND_GYM_PREFIX + task)
+    env_id = gym_id(task)
+    if env_id not in gym.registry:
+        gym.register(
+            env_id, entry_point=f"{__name__}:task_env", kwargs={"task": task}, max_episode_steps=length
+        )
+    return env_id
+
+
+def register_all() -> list[str]:
+    """Register every DM Control Suite task of MuJoCo Playground, so that a fresh process can
+    ``gymnasium.make("playground/CheetahRun-v0")`` after ``td3.envs.bridge.register_all()``."""
+    from mujoco_playground import registry
+
+    return [register(task) for task in sorted(registry.dm_control_suite.ALL_ENVS)]
+
+
 def make(env_id: str) -> gym.Env:
-    """``playground-gym:TASK`` (e.g. ``playground-gym:CheetahRun``) as a gymnasium.Env (impl=jax)."""
+    """``playground-gym:TASK`` (e.g. ``playground-gym:CheetahRun``) as a gymnasium.Env (impl=jax), made by
+    ``gymnasium.make`` from the task's registered spec."""
     if not env_id.startswith(PLAYGROUND_GYM_PREFIX):
         raise EnvError(f"{env_id!r} is not a {PLAYGROUND_GYM_PREFIX}TASK id, e.g. playground-gym:CheetahRun")
-    env, length = _load(env_id[len(PLAYGROUND_GYM_PREFIX) :], env_id)
-    return wrap(env, length, env_id)
+    return gym.make(register(env_id[len(PLAYGROUND_GYM_PREFIX) :]))

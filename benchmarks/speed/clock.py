@@ -1,0 +1,81 @@
+"""Timing the learning phase from the env's side: a wrapper that notes when the window opens and closes."""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+
+
+class StepClock(gym.Wrapper):
+    """Records ``(perf_counter, time)`` when ``step()`` returns for the ``first``-th and ``last``-th time.
+
+    ``barrier``, if given, is called at the ``first``-th return before the time is taken, so that
+    parallel processes start their windows together.
+    """
+
+    def __init__(
+        self, env: gym.Env, first: int, last: int, barrier: Callable[[], None] | None = None
+    ) -> None:
+        super().__init__(env)
+        self.first, self.last, self.barrier = first, last, barrier
+        self.calls = 0
+        self.times: dict[int, tuple[float, float]] = {}
+
+    def step(self, action: Any) -> Any:
+        out = self.env.step(action)
+        self.calls += 1
+        if self.calls == self.first and self.barrier is not None:
+            self.barrier()
+        if self.calls in (self.first, self.last):
+            self.times[self.calls] = (time.perf_counter(), time.time())
+        return out
+
+
+def file_barrier(folder: str, parties: int, name: str, timeout_s: float = 1800.0) -> Callable[[], None]:
+    """A barrier between processes: each drops a file in ``folder`` and waits for ``parties`` files."""
+
+    def wait() -> None:
+        Path(folder, name).touch()
+        deadline = time.monotonic() + timeout_s
+        while len(os.listdir(folder)) < parties:
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"barrier: only {len(os.listdir(folder))} of {parties} processes arrived")
+            time.sleep(0.002)
+
+    return wait
+
+
+def window(clock: StepClock, first: int, last: int) -> dict[str, float]:
+    """The learning-phase window between step-call ``first`` and ``last`` as a rate and wall times."""
+    if first not in clock.times or last not in clock.times:
+        raise RuntimeError(f"the run ended before env step {last} (made {clock.calls} steps)")
+    (p1, w1), (p2, w2) = clock.times[first], clock.times[last]
+    return {
+        "env_steps_per_s": (last - first) / (p2 - p1),
+        "seconds": p2 - p1,
+        "wall_start": w1,
+        "wall_end": w2,
+    }
+
+
+@dataclass(frozen=True)
+class Phases:
+    """S random steps, W warm-up learning steps, N measured learning steps."""
+
+    start: int
+    warmup: int
+    measured: int
+
+    @property
+    def first(self) -> int:
+        return self.start + self.warmup
+
+    @property
+    def total(self) -> int:
+        return self.start + self.warmup + self.measured

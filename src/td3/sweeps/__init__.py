@@ -1,0 +1,2 @@
+"""``td3 sweep`` on Ray Tune: plan the grid (``plan``), run one trial (``trial``), drive Tune (``driver``),
+summarize over seeds (``summary``)."""

@@ -1,0 +1,168 @@
+"""The summary of a sweep, from the trials' own files (td3.use.stats): per setting, the final return's mean
+with a 95% Student-t interval over seeds, the IQM and the paper's statistic. Needs no Ray."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from td3.store import rundir
+from td3.sweeps.plan import OUTCOMES_FILE, SUMMARY_FILE, read_spec, read_status
+from td3.use import stats
+
+SUMMARY_COLUMNS = (
+    "env",
+    "setting",
+    "seeds",
+    "seeds_done",
+    "final_mean",
+    "final_ci95_low",
+    "final_ci95_high",
+    "final_iqm",
+    "best_mean",
+    "best_step",
+    "wall_s_mean",
+    "failed",
+    "stopped_early",
+    "failures",
+)
+
+
+@dataclass
+class Summary:
+    """One row per (env, setting) of a sweep, in the order of its spec (SUMMARY_COLUMNS)."""
+
+    rows: list[dict[str, Any]]
+
+    @property
+    def unfinished(self) -> int:
+        """Trials neither complete, failed nor stopped early: what ``td3 sweep --resume DIR`` runs."""
+        return sum(r["seeds"] - r["seeds_done"] - r["failed"] - r["stopped_early"] for r in self.rows)
+
+    def table(self) -> str:
+        """The summary as aligned text, for the terminal."""
+        head = [
+            "env",
+            "setting",
+            "seeds",
+            "final (95% CI)",
+            "IQM",
+            "best (step)",
+            "wall s",
+            "failed",
+            "early",
+        ]
+        lines = [head]
+        for r in self.rows:
+            ci = (
+                ""
+                if math.isnan(r["final_ci95_low"])
+                else f" [{r['final_ci95_low']:.1f}, {r['final_ci95_high']:.1f}]"
+            )
+            best = "" if math.isnan(r["best_mean"]) else f"{r['best_mean']:.1f} ({r['best_step']})"
+            lines.append(
+                [
+                    r["env"],
+                    r["setting"],
+                    f"{r['seeds_done']}/{r['seeds']}",
+                    ("" if math.isnan(r["final_mean"]) else f"{r['final_mean']:.1f}") + ci,
+                    "" if math.isnan(r["final_iqm"]) else f"{r['final_iqm']:.1f}",
+                    best,
+                    f"{r['wall_s_mean']:.0f}" if not math.isnan(r["wall_s_mean"]) else "",
+                    str(r["failed"]),
+                    str(r["stopped_early"]),
+                ]
+            )
+        widths = [max(len(line[i]) for line in lines) for i in range(len(head))]
+        text = ["  ".join(c.ljust(w) for c, w in zip(line, widths, strict=True)).rstrip() for line in lines]
+        for r in self.rows:
+            if r["failures"]:
+                text.append(f"{r['env']} {r['setting']}: {r['failures']}")
+        left = self.unfinished
+        if left:
+            text.append(f"{left} trial(s) not finished: td3 sweep --resume DIR continues them")
+        return "\n".join(text)
+
+
+def summarize(out: str | Path) -> Summary:
+    """The summary of the sweep in ``out`` from its trials' files; also written to DIR/summary.csv.
+
+    Per (env, setting), over the seeds that completed: the final evaluation's return, mean and 95%
+    t-interval over seeds and the interquartile mean; the paper's statistic (max over evaluations of
+    the mean over seeds, at the steps every completed seed evaluated); the mean wall time of a seed;
+    failed trials with their reasons and trials stopped early by the scheduler.
+    """
+    from td3.use.plot import read_run
+
+    out = Path(out)
+    spec = read_spec(out)
+    steps = int(spec["steps"])
+    try:
+        outcomes = json.loads((out / OUTCOMES_FILE).read_text())
+    except (OSError, ValueError):
+        outcomes = {}
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for t in spec["trials"]:
+        groups.setdefault((t["env"], t["setting"]), []).append(t)
+    rows = []
+    for (env, setting), trials in groups.items():
+        done, failures, stopped, walls = [], [], 0, []
+        for t in trials:
+            run_dir = out / t["dir"]
+            status = read_status(run_dir)
+            outcome = outcomes.get(t["dir"], {})
+            if status.get("status") == "complete" and int(status.get("step", -1)) == steps:
+                run = read_run(run_dir)
+                done.append(run)
+                walls.append(_last_wall(run_dir))
+            elif status.get("status") == "failed":
+                failures.append(f"s{t['seed']}: {status.get('message', 'failed')}")
+            elif outcome.get("outcome") == "error":
+                failures.append(f"s{t['seed']}: {outcome.get('reason', 'error')}")
+            elif status.get("status") == "interrupted" and "stopped early" in status.get("message", ""):
+                stopped += 1
+        finals = [float(r.returns[-1]) for r in done]
+        mean, low, high = stats.t_interval(finals)
+        best, best_step = stats.best_mean(done) if done else (math.nan, -1)
+        rows.append(
+            {
+                "env": env,
+                "setting": setting,
+                "seeds": len(trials),
+                "seeds_done": len(done),
+                "final_mean": mean,
+                "final_ci95_low": low,
+                "final_ci95_high": high,
+                "final_iqm": stats.iqm(finals),
+                "best_mean": best,
+                "best_step": best_step,
+                "wall_s_mean": float(np.mean(walls)) if walls else math.nan,
+                "failed": len(failures),
+                "stopped_early": stopped,
+                "failures": "; ".join(failures),
+            }
+        )
+    summary = Summary(rows)
+    text = io.StringIO()
+    writer = csv.DictWriter(text, SUMMARY_COLUMNS)
+    writer.writeheader()
+    for r in rows:
+        writer.writerow({k: ("" if isinstance(v, float) and math.isnan(v) else v) for k, v in r.items()})
+    rundir.write_atomic(out / SUMMARY_FILE, text.getvalue())
+    return summary
+
+
+def _last_wall(run_dir: Path) -> float:
+    with open(run_dir / "eval.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    try:
+        return float(rows[-1]["wall_s"])
+    except (IndexError, KeyError, ValueError):
+        return math.nan
