@@ -94,7 +94,7 @@ def train_for(
     ``progress``: one line per evaluation (wall seconds, step, return)."""
     from td3.agent.config import preset
     from td3.envs.ids import PLAYGROUND_PREFIX
-    from td3.training import classic as loop
+    from td3.training import run as loop
     from td3.training import vector
 
     config = preset(preset_name, env_id, **{**BOOKKEEPING, **sets})

@@ -57,7 +57,17 @@ def test_presets_match_the_spec() -> None:
     )
     assert preset("no-cdq").num_critics == 1 and preset("no-tps").policy_noise == 0.0
     assert preset("no-dp").policy_delay == 1
-    assert set(PRESETS) == {"fujimoto", "paper", "ddpg", "no-cdq", "no-tps", "no-dp", "fast", "fast-cpu"}
+    assert set(PRESETS) == {
+        "fujimoto",
+        "paper",
+        "ddpg",
+        "no-cdq",
+        "no-tps",
+        "no-dp",
+        "td7",
+        "fast",
+        "fast-cpu",
+    }
     with pytest.raises(ConfigError, match="unknown preset 'td4'; choose one of fujimoto"):
         preset("td4")
 

@@ -243,7 +243,7 @@ def test_onnx_export_standardizes_inside_the_graph(tmp_path: Path) -> None:
 
 
 def test_classic_loop_refuses_vector_only_settings(tmp_path: Path) -> None:
-    from td3.training.classic import train
+    from td3.training.run import train
 
     for field, value in (("normalize_obs", True), ("expl_noise_max", 0.3), ("n_step", 3)):
         with pytest.raises(ConfigError, match=f"{field}=.* needs the vectorized loop"):

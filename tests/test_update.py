@@ -183,3 +183,38 @@ def test_every_preset_runs_an_update(preset_name: str) -> None:
     assert np.isfinite(metrics["critic_loss"])
     assert not _leaves_equal(new.critic, state.critic)
     assert jax.tree.leaves(new.critic)[0].shape[0] == config.num_critics
+
+
+def test_a_fujimoto_update_is_pinned_to_its_values_before_td7() -> None:
+    """Two fujimoto updates (hidden 32x32) from PRNGKey(3) on a fixed batch: the losses and the parameters'
+    sum of magnitudes printed by the code before TD7 was added (commit 69369f6, and 75aedbe), so adding
+    the td7 learner left TD3's arithmetic as it was."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    import pytest
+
+    from td3.agent.config import preset
+    from td3.agent.update import TD3, Batch
+
+    rng = np.random.default_rng(7)
+    shapes = ((16, 5), (16, 2), 16, (16, 5), 16)
+    obs, act, rew, nxt, term = (
+        rng.normal(size=shapes[0]),
+        rng.uniform(-1, 1, shapes[1]),
+        rng.normal(size=16),
+        rng.normal(size=shapes[3]),
+        rng.random(16) < 0.2,
+    )
+    batch = Batch(*(jnp.asarray(x, jnp.float32) for x in (obs, act, rew, nxt, term)))
+    agent = TD3(preset("fujimoto", hidden_sizes=(32, 32)), 5, 2)
+    state = agent.init(jax.random.PRNGKey(3))
+    state, first = agent.update(state, batch)
+    state, second = agent.update(state, batch)
+    assert float(first["critic_loss"]) == pytest.approx(1.9318115711212158, rel=1e-6)
+    assert float(second["critic_loss"]) == pytest.approx(1.9240281581878662, rel=1e-6)
+    assert float(second["actor_loss"]) == pytest.approx(0.07596088945865631, rel=1e-5)
+    nets = (state.actor, state.critic, state.actor_target, state.critic_target)
+    assert float(sum(jnp.sum(jnp.abs(x)) for x in jax.tree.leaves(nets))) == pytest.approx(
+        881.41357421875, rel=1e-6
+    )

@@ -33,8 +33,8 @@ if TYPE_CHECKING:
     from td3.agent.config import PRESETS, TD3Config, preset
     from td3.sweeps.driver import resume_sweep, sweep
     from td3.sweeps.summary import Summary, summarize
-    from td3.training.classic import resume, train
     from td3.training.lifecycle import Hooks, TrainResult
+    from td3.training.run import resume, train
     from td3.use.export import export
     from td3.use.policy import Policy, load
 
@@ -44,8 +44,8 @@ _WHERE = {
     "preset": "td3.agent.config",
     "Hooks": "td3.training.lifecycle",
     "TrainResult": "td3.training.lifecycle",
-    "train": "td3.training.classic",
-    "resume": "td3.training.classic",
+    "train": "td3.training.run",
+    "resume": "td3.training.run",
     "Policy": "td3.use.policy",
     "load": "td3.use.policy",
     "export": "td3.use.export",

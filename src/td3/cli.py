@@ -87,8 +87,8 @@ def train(
     """
     from td3.agent.config import parse_overrides
     from td3.agent.config import preset as make_preset
-    from td3.training.classic import resume as resume_run
-    from td3.training.classic import train as train_run
+    from td3.training.run import resume as resume_run
+    from td3.training.run import train as train_run
 
     with _user_errors():
         if resume is not None:

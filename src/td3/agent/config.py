@@ -97,6 +97,36 @@ class TD3Config:
         "vectorized loop: feed actor and critics observations standardized by running statistics of "
         "every observation collected (saved in checkpoints and used by td3 eval and export)",
     )
+    algorithm: str = _f(
+        "td3", "the learner: td3, or td7 (TD3 plus SALE, LAP, hard target copies, policy checkpoints)"
+    )
+    sale: bool = _f(True, "td7: SALE, the state and state-action embeddings that actor and critics read")
+    lap: bool = _f(True, "td7: LAP, prioritized replay with its Huber loss; false = uniform replay, MSE")
+    value_clip: bool = _f(
+        True, "td7: clip the target's bootstrap value to the range of targets seen up to the last copy"
+    )
+    policy_checkpoints: bool = _f(
+        True,
+        "td7: train in a burst at each episode's end and act, evaluate and export with the checkpoint "
+        "policy, the one with the best minimum return over its assessment episodes",
+    )
+    target_update_rate: int = _f(
+        250, "td7: updates between hard copies of the targets (actor, critics, encoders)"
+    )
+    zs_dim: int = _f(256, "td7: width of the embeddings z_s and z_sa")
+    encoder_hidden: int = _f(256, "td7: hidden width of the encoders f and g (ELU)")
+    encoder_lr: float = _f(3e-4, "td7: Adam learning rate of the encoder")
+    lap_alpha: float = _f(0.4, "td7: LAP's exponent: priority = max(|TD error|, min_priority)^alpha")
+    lap_min_priority: float = _f(1.0, "td7: LAP's floor of the priority and the Huber loss's threshold")
+    checkpoint_episodes: int = _f(
+        20, "td7: assessment episodes of each policy once checkpoint_after updates are done (1 before)"
+    )
+    checkpoint_after: int = _f(
+        750_000, "td7: updates after which assessments use checkpoint_episodes episodes"
+    )
+    checkpoint_reset_weight: float = _f(
+        0.9, "td7: the best minimum return is scaled by this once checkpoint_after updates are done"
+    )
 
     def __post_init__(self) -> None:
         _check_types(self)
@@ -175,10 +205,37 @@ def _check_types(cfg: TD3Config) -> None:
             raise ConfigError(f"{f.name} must be {_type_name(tp)}, got {value!r}")
 
 
+ALGORITHMS = ("td3", "td7")
+# TD7's fields, with the values a td3 run must leave them at (their defaults: TD7's own settings).
+TD7_FIELDS = (
+    "sale",
+    "lap",
+    "value_clip",
+    "policy_checkpoints",
+    "target_update_rate",
+    "zs_dim",
+    "encoder_hidden",
+    "encoder_lr",
+    "lap_alpha",
+    "lap_min_priority",
+    "checkpoint_episodes",
+    "checkpoint_after",
+    "checkpoint_reset_weight",
+)
+
+
 def _check_ranges(c: TD3Config) -> None:
     def need(ok: bool, msg: str) -> None:
         if not ok:
             raise ConfigError(msg)
+
+    need(c.algorithm in ALGORITHMS, f"algorithm must be one of {', '.join(ALGORITHMS)}, got {c.algorithm!r}")
+    if c.algorithm == "td3":
+        defaults = {f.name: f.default for f in dataclasses.fields(TD3Config)}
+        changed = [k for k in TD7_FIELDS if getattr(c, k) != defaults[k]]
+        need(not changed, f"{', '.join(changed)} is a td7 setting: add --set algorithm=td7 (or --preset td7)")
+    else:
+        _check_td7(c, need)
 
     for name in ("actor_lr", "critic_lr", "tau", "gamma", "expl_noise", "policy_noise", "noise_clip"):
         need(math.isfinite(getattr(c, name)), f"{name} must be a finite number, got {getattr(c, name)}")
@@ -238,6 +295,41 @@ def _check_ranges(c: TD3Config) -> None:
     )
 
 
+def _check_td7(c: TD3Config, need: Any) -> None:
+    """What TD7 (algorithm=td7) takes: its own fields in range, and none of the recipes it does not have."""
+    for name in ("encoder_lr", "lap_alpha", "lap_min_priority", "checkpoint_reset_weight"):
+        need(math.isfinite(getattr(c, name)), f"{name} must be a finite number, got {getattr(c, name)}")
+    need(c.encoder_lr > 0, f"encoder_lr must be > 0, got {c.encoder_lr}")
+    need(c.target_update_rate >= 1, f"target_update_rate must be >= 1, got {c.target_update_rate}")
+    need(c.zs_dim >= 1 and c.encoder_hidden >= 1, "zs_dim and encoder_hidden must be >= 1")
+    need(c.lap_alpha >= 0, f"lap_alpha must be >= 0, got {c.lap_alpha}")
+    need(c.lap_min_priority > 0, f"lap_min_priority must be > 0, got {c.lap_min_priority}")
+    need(c.checkpoint_episodes >= 1, f"checkpoint_episodes must be >= 1, got {c.checkpoint_episodes}")
+    need(c.checkpoint_after >= 0, f"checkpoint_after must be >= 0, got {c.checkpoint_after}")
+    need(
+        0 < c.checkpoint_reset_weight <= 1,
+        f"checkpoint_reset_weight must be in (0, 1], got {c.checkpoint_reset_weight}",
+    )
+    need(
+        len(c.hidden_sizes) == 2,
+        f"td7's networks have two hidden layers: hidden_sizes=256,256, got {c.hidden_sizes}",
+    )
+    unsupported = {
+        "num_critics": 2,
+        "update_every": 1,
+        "overlap_updates": False,
+        "critic_atoms": 0,
+        "weight_decay": 0.0,
+        "normalize_obs": False,
+        "num_envs": 1,
+        "updates_per_step": 1,
+        "n_step": 1,
+        "expl_noise_max": 0.0,
+    }
+    used = [f"{k}={getattr(c, k)}" for k, off in unsupported.items() if getattr(c, k) != off]
+    need(not used, f"{', '.join(used)} is not part of td7; leave it at its default with algorithm=td7")
+
+
 # The paper uses 1,000 random steps on these three small tasks (Fujimoto et al. 2018, appendix).
 _PAPER_SHORT_START = ("InvertedPendulum", "InvertedDoublePendulum", "Reacher")
 # Classic-control tasks (not in the paper) learn within ~20k steps, less than the 25k random steps of the
@@ -277,6 +369,9 @@ _PRESETS: dict[str, dict[str, Any]] = {
     "no-cdq": dict(num_critics=1),
     "no-tps": dict(policy_noise=0.0),
     "no-dp": dict(policy_delay=1),
+    # TD7 (Fujimoto et al. 2023) with its authors' hyperparameters (sfujim/TD7): TD3's, plus SALE, LAP,
+    # hard target copies every 250 updates, value clipping and policy checkpoints (the td7 fields' defaults).
+    "td7": dict(algorithm="td7"),
     # FastTD3 (Seo et al. 2025) on MuJoCo Playground's DM Control Suite tasks, its published settings
     # (its CheetahRun config, which its authors give for DM Control tasks in general): 1024 envs, 2
     # updates per step of all envs, batch 32768, C51 critics with 101 atoms on [-500, 500], 3-step

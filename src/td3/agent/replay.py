@@ -95,6 +95,10 @@ class ReplayBuffer:
         With ``rounds``, that many mini-batches in one draw, stacked on a leading axis.
         """
         idx = rng.integers(0, self.size, size=batch_size if rounds is None else (rounds, batch_size))
+        return self.gather(idx)
+
+    def gather(self, idx: np.ndarray) -> Batch:
+        """The transitions at ring indices ``idx`` (any shape), as a Batch of that leading shape."""
         nxt = self.next_row[idx]
         next_obs = self.obs[np.maximum(nxt, 0)]
         ends = nxt < 0  # episode ends: s' is in final_obs (a few rows per batch)

@@ -123,6 +123,14 @@ class TD3(struct.PyTreeNode):
         """pi_phi(s) of raw observations: standardized first where the run normalizes them."""
         return self.act(actor, normalize(obs_norm, obs))
 
+    def exploring(self, state: TrainState) -> Params:
+        """The actor that collects data (TD7's learner reads an encoder too: td3.agent.td7)."""
+        return state.actor
+
+    def deployed(self, state: TrainState) -> Params:
+        """The actor that evaluation, td3 eval, video and export use."""
+        return state.actor
+
     def q1(self, critic: Params, obs: jax.Array, action: jax.Array) -> jax.Array:
         """Q_theta1 alone: the first member of the critic ensemble (a C51 critic's mean)."""
         first = jax.tree.map(lambda p: p[:1], critic)

@@ -146,8 +146,8 @@ def trial_main(config: dict[str, Any]) -> None:
     cores = _claim_cores(int(spec["cpus"]))  # before anything starts JAX's thread pools
     from ray import tune
 
-    from td3.training.classic import resume, train
     from td3.training.lifecycle import Hooks, StopRun
+    from td3.training.run import resume, train
 
     run_dir = Path(spec["out"]) / spec["dir"]
     steps = int(spec["steps"])

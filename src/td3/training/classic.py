@@ -30,37 +30,29 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from td3.agent.config import TD3Config, preset
+from td3.agent.config import TD3Config
+from td3.agent.learners import learner
 from td3.agent.networks import act_on_host
 from td3.agent.replay import ReplayBuffer
 from td3.agent.update import TD3, Batch, TrainState
-from td3.envs.make import EnvLike, env_name, make_env, space_info
+from td3.envs.make import EnvLike, make_env
 from td3.errors import (
     CheckpointError,
-    ConfigError,
     EnvError,
     MemoryLimitError,
     NonFiniteError,
 )
-from td3.store import checkpoint, rundir
+from td3.store import checkpoint
 from td3.training.lifecycle import (
     EVAL_SEED_OFFSET,
-    Hooks,
     Session,
-    TrainResult,
-    check_steps_seed,
-    new_record,
-    read_record,
-    resume_run,
-    start,
 )
-from td3.training.memory import check_buffer
 from td3.use.evaluate import EVAL_BATCH, evaluate
 from td3.use.policy import train_state_from
 
 # Jitted once per (config, space sizes): TD3 is a frozen, hashable dataclass passed as a static argument,
 # so runs with equal settings in one process (resumes, notebooks, tests) share the compiled functions.
-_act = jax.jit(TD3.act, static_argnums=0)
+_act = jax.jit(lambda agent, params, obs: agent.act(params, obs), static_argnums=0)
 
 
 @functools.partial(jax.jit, static_argnums=0, donate_argnums=1)
@@ -105,6 +97,9 @@ class Carry:
     t: int = 0  # env steps done
     # update_every > 1: the actor's parameters that explore, on the host (act_on_host); None otherwise.
     acting: Any = None
+    # td7 (td3.training.td7): whether its updates have started, and its policy checkpoints' counters.
+    allow_train: bool = False
+    schedule: Any = None
 
 
 def _check_finite(obs: np.ndarray, reward: float, step: int) -> None:
@@ -117,93 +112,6 @@ def _check_finite(obs: np.ndarray, reward: float, step: int) -> None:
         raise NonFiniteError(f"the environment returned a NaN or inf reward ({reward}) at step {step}")
 
 
-def train(
-    env: EnvLike,
-    config: TD3Config | None = None,
-    *,
-    steps: int = 1_000_000,
-    seed: int = 0,
-    preset_name: str = "fujimoto",
-    out: str | Path | None = None,
-    progress: bool = True,
-    hooks: Hooks | None = None,
-) -> TrainResult:
-    """Train TD3 on ``env`` (a Gymnasium id, an Env instance or a factory) and write a run directory.
-
-    ``config`` defaults to the preset named ``preset_name``. Returns a TrainResult holding the
-    final state, the last evaluation's returns and the run directory.
-    """
-    check_steps_seed(steps, seed)
-    name = env_name(env)
-    config = config if config is not None else preset(preset_name, name if isinstance(env, str) else None)
-    check_classic(config)
-    config = config.resolved()  # config.json records the dtype matmul_dtype="auto" chose here
-    train_env = make_env(env)
-    run_dir = Path(out) if out is not None else rundir.default_run_dir(name, preset_name, seed)
-    env_id = env if isinstance(env, str) else None
-    record = new_record(env_id, name, preset_name, seed, steps, config, space_info(train_env))
-    _check_memory(config, record["spaces"])
-    loop = lambda: ClassicLoop(run_dir, record, config, train_env, env)  # noqa: E731
-    return start(run_dir, record, loop, hooks, progress)
-
-
-def resume(
-    run_dir: str | Path,
-    *,
-    steps: int | None = None,
-    env: EnvLike | None = None,
-    progress: bool = True,
-    hooks: Hooks | None = None,
-) -> TrainResult:
-    """Continue a run from its latest checkpoint to its configured step count (or ``steps``).
-
-    Runs trained on an env id remake it; runs trained on a custom env need ``env`` again.
-    """
-    run_dir = Path(run_dir)
-    record, config = read_record(run_dir)
-    env_like: EnvLike | None = env if env is not None else record.get("env_id")
-    if env_like is None:
-        raise EnvError(f"{run_dir} was trained on a custom env; resume it from Python: resume(DIR, env=...)")
-    _check_memory(config, record["spaces"])
-
-    def make_loop() -> ClassicLoop:
-        train_env = make_env(env_like)
-        if space_info(train_env) != record["spaces"]:
-            raise CheckpointError(
-                f"the env's spaces {space_info(train_env)['observation_space']} / "
-                f"{space_info(train_env)['action_space']} do not match the run's "
-                f"{record['spaces']['observation_space']} / {record['spaces']['action_space']}"
-            )
-        return ClassicLoop(run_dir, record, config, train_env, env_like)
-
-    return resume_run(run_dir, record, steps, make_loop, hooks, progress)
-
-
-# Settings of the vectorized loop (td3.training.vector) that this loop does not implement, and their no-op.
-VECTOR_ONLY = {
-    "num_envs": 1,
-    "updates_per_step": 1,
-    "n_step": 1,
-    "expl_noise_max": 0.0,
-    "normalize_obs": False,
-}
-
-
-def check_classic(config: TD3Config) -> None:
-    """Refuse settings that only the vectorized loop implements, instead of ignoring them."""
-    used = [f"{k}={getattr(config, k)}" for k, off in VECTOR_ONLY.items() if getattr(config, k) != off]
-    if used:
-        raise ConfigError(
-            f"{', '.join(used)} needs the vectorized loop, which trains on JAX-native envs "
-            "(e.g. td3 train playground:CheetahRun); leave it at its default for a Gymnasium env"
-        )
-
-
-def _check_memory(config: TD3Config, spaces: dict[str, Any]) -> None:
-    """Refuse a replay buffer that cannot fit in memory, before it (or anything else) is made."""
-    check_buffer(config.buffer_size, ReplayBuffer.row_bytes(int(spaces["obs_dim"]), int(spaces["act_dim"])))
-
-
 class ClassicLoop:
     """The classic loop's part of a run (td3.training.lifecycle drives it): one Gymnasium env on the host,
     the replay buffer on the host, one update per env step on the device."""
@@ -214,7 +122,7 @@ class ClassicLoop:
         self.run_dir, self.config = run_dir, config
         self.env = train_env
         spaces = record["spaces"]
-        self.agent = TD3(config, spaces["obs_dim"], spaces["act_dim"])
+        self.agent = learner(config, spaces["obs_dim"], spaces["act_dim"])
         self.seed = int(record["seed"])
         n_eval = min(config.eval_episodes, EVAL_BATCH)
         self.eval_envs = [_eval_env(env_like) for _ in range(n_eval)]
@@ -234,7 +142,7 @@ class ClassicLoop:
     def fresh(self) -> Carry:
         state = self.agent.init(jax.random.PRNGKey(self.seed))  # steps 2-3
         try:
-            buffer = ReplayBuffer(self.config.buffer_size, self.agent.obs_dim, self.agent.act_dim)  # step 1
+            buffer = self._new_buffer()  # step 1
         except MemoryError:  # where the address space is limited (ulimit -v), numpy refuses it outright
             raise MemoryLimitError(
                 f"cannot allocate a replay buffer of buffer_size={self.config.buffer_size:,} "
@@ -248,6 +156,12 @@ class ClassicLoop:
         _check_finite(obs, 0.0, 0)
         acting = jax.device_get(state.actor) if self.config.update_every > 1 else None
         return Carry(state, buffer, rng, Episode(reset_seed, obs), acting=acting)
+
+    def _new_buffer(self) -> ReplayBuffer:
+        return ReplayBuffer(self.config.buffer_size, self.agent.obs_dim, self.agent.act_dim)
+
+    def _buffer_from(self, arrays: dict[str, np.ndarray]) -> ReplayBuffer:
+        return ReplayBuffer.from_arrays(arrays)
 
     def steps_done(self, carry: Carry) -> int:
         return carry.t
@@ -274,7 +188,7 @@ class ClassicLoop:
     def restore(self, groups: dict[str, dict[str, np.ndarray]], meta: dict[str, Any]) -> Carry:
         state = train_state_from(self.agent, groups, self.run_dir)
         try:
-            buffer = ReplayBuffer.from_arrays(groups["replay"])
+            buffer = self._buffer_from(groups["replay"])
             rng = np.random.default_rng()
             rng.bit_generator.state = meta["rng"]
             ep_meta, ep_arrays = meta["episode"], groups["episode"]
@@ -302,89 +216,115 @@ class ClassicLoop:
     # -- the chunk ---------------------------------------------------------------------------
 
     def evaluate(self, carry: Carry) -> np.ndarray:
-        state = carry.state
-        policy = lambda obs: np.asarray(self._act(state.actor, obs))  # noqa: E731
+        return self._evaluate_params(self.agent.deployed(carry.state))
+
+    def _evaluate_params(self, params: Any) -> np.ndarray:
+        """The returns of the deterministic policy of ``params`` on the evaluation envs."""
+        policy = lambda obs: np.asarray(self._act(params, obs))  # noqa: E731
         returns, _ = evaluate(policy, self.eval_envs, self.config.eval_episodes, self.seed + EVAL_SEED_OFFSET)
         return returns
 
     def advance(self, carry: Carry, until: int, session: Session) -> tuple[Carry, dict[str, float] | None]:
         """Env steps up to ``until`` (or the step at which a stop signal arrived); mutates ``carry``."""
-        c, act_dim = self.config, self.agent.act_dim
+        c = self.config
         if self._updates is None:  # the first chunk of this process
             self._updates = int(carry.state.step)  # host mirror of state.step: no device sync per step
             self._tick = (time.perf_counter(), carry.t)
             # overlap_updates: the actor after the latest round, which explores once the next round is
             # queued. It equals state.actor whenever a checkpoint is written, so it is not saved.
             self._newest_actor = jax.device_get(carry.state.actor) if c.overlap_updates else None
-        rng, buffer, metrics = carry.rng, carry.buffer, self._metrics
-        ahead, updates = self._ahead, self._updates
         while carry.t < until:
-            t, episode = carry.t, carry.episode
-            if t < c.start_steps:
-                action = rng.uniform(-1.0, 1.0, act_dim).astype(np.float32)
-            else:
-                if carry.acting is not None:  # update_every > 1: act on the host, never behind a round
-                    mean = act_on_host(carry.acting, episode.obs)
-                else:
-                    mean = ahead if ahead is not None else self._act(carry.state.actor, episode.obs)
-                noise = rng.normal(0.0, c.expl_noise, act_dim)
-                action = np.clip(np.asarray(mean) + noise, -1.0, 1.0).astype(np.float32)
-            ahead = None
-            next_obs, reward, terminated, truncated, _ = self.env.step(action)
-            next_obs, reward = np.asarray(next_obs, np.float32), float(reward)
-            _check_finite(next_obs, reward, t + 1)
-            buffer.add(episode.obs, action, reward, next_obs, terminated, truncated)  # step 1
-            episode.actions.append(action)
-            episode.ret += reward
-            episode.obs = next_obs
-            carry.t = t = t + 1
-            if terminated or truncated:
-                session.episode(t, episode.ret, len(episode.actions))
-                reset_seed = int(rng.integers(2**31))
-                obs, _ = self.env.reset(seed=reset_seed)
-                obs = np.asarray(obs, np.float32)
-                _check_finite(obs, 0.0, t)
-                carry.episode = Episode(reset_seed, obs)
-            learning = t > c.start_steps and len(buffer) >= c.batch_size
-            if learning and c.update_every > 1:
-                if t % c.update_every == 0:
-                    # update_every updates in one call (Spinning Up's schedule; off by default), each on
-                    # its own mini-batch drawn now (step 4), dispatched asynchronously.
-                    batches = buffer.sample(rng, c.batch_size, rounds=c.update_every)
-                    carry.state, m, new_actor = self._update_round(carry.state, batches)
-                    updates += c.update_every
-                    metrics.append(m)
-                    if c.overlap_updates:
-                        # Explore with the previous round's actor while this round runs on the device.
-                        carry.acting, self._newest_actor = jax.device_get(self._newest_actor), new_actor
-                    else:
-                        carry.acting = jax.device_get(new_actor)  # waits for the round
-            elif learning:
-                batch = buffer.sample(rng, c.batch_size)  # step 4
-                early = None
-                if (updates + 1) % c.policy_delay:
-                    # This update leaves the actor as it is (step 13 runs every policy_delay-th update), so
-                    # the next action is the same before and after it: dispatch it first, and the env steps
-                    # on the host while the update runs on the device.
-                    early = self._act(carry.state.actor, carry.episode.obs)
-                # Steps 4-15, dispatched asynchronously; also returns pi(s') with the updated actor.
-                carry.state, m, ahead = self._update_and_act(carry.state, batch, carry.episode.obs)
-                ahead = early if early is not None else ahead
-                updates += 1
-                metrics.append(m)
-            session.bar.advance(t)
+            ended = self._step(carry, self._action(carry), session)
+            self._learn(carry, ended)
+            session.bar.advance(carry.t)
             if session.stop.raised:
                 break
-        self._ahead, self._updates = ahead, updates
         if carry.t % c.log_every:
             return carry, None
         now = time.perf_counter()
         tick_t, tick_step = self._tick
         rate = (carry.t - tick_step) / (now - tick_t)
         self._tick = (now, carry.t)
-        scalars = {"perf/steps_per_s": rate, **_mean_metrics(metrics)}
-        metrics.clear()
+        scalars = {"perf/steps_per_s": rate, **_mean_metrics(self._metrics)}
+        self._metrics.clear()
         return carry, scalars
+
+    def _random(self, carry: Carry) -> bool:
+        """Whether this step's action is uniform random (the first start_steps steps)."""
+        return carry.t < self.config.start_steps
+
+    def _mean_action(self, carry: Carry) -> Any:
+        """pi(s) of the current observation, before exploration noise."""
+        if carry.acting is not None:  # update_every > 1: act on the host, never behind a round
+            return act_on_host(carry.acting, carry.episode.obs)
+        if self._ahead is not None:
+            return self._ahead
+        return self._act(self.agent.exploring(carry.state), carry.episode.obs)
+
+    def _action(self, carry: Carry) -> np.ndarray:
+        c, act_dim, rng = self.config, self.agent.act_dim, carry.rng
+        if self._random(carry):
+            action = rng.uniform(-1.0, 1.0, act_dim).astype(np.float32)
+        else:
+            noise_free = self._mean_action(carry)
+            noise = rng.normal(0.0, c.expl_noise, act_dim)
+            action = np.clip(np.asarray(noise_free) + noise, -1.0, 1.0).astype(np.float32)
+        self._ahead = None
+        return action
+
+    def _step(self, carry: Carry, action: np.ndarray, session: Session) -> tuple[int, float] | None:
+        """One env step stored in the buffer (step 1); at an episode's end, its (length, return), logged,
+        and the env reset with a seed from the run's Generator."""
+        episode, t = carry.episode, carry.t
+        next_obs, reward, terminated, truncated, _ = self.env.step(action)
+        next_obs, reward = np.asarray(next_obs, np.float32), float(reward)
+        _check_finite(next_obs, reward, t + 1)
+        carry.buffer.add(episode.obs, action, reward, next_obs, terminated, truncated)  # step 1
+        episode.actions.append(action)
+        episode.ret += reward
+        episode.obs = next_obs
+        carry.t = t = t + 1
+        if not (terminated or truncated):
+            return None
+        session.episode(t, episode.ret, len(episode.actions))
+        reset_seed = int(carry.rng.integers(2**31))
+        obs, _ = self.env.reset(seed=reset_seed)
+        obs = np.asarray(obs, np.float32)
+        _check_finite(obs, 0.0, t)
+        carry.episode = Episode(reset_seed, obs)
+        return len(episode.actions), episode.ret
+
+    def _learn(self, carry: Carry, ended: tuple[int, float] | None) -> None:
+        """TD3's schedule: one update after each env step once start_steps are done (or rounds of them)."""
+        c, t, buffer, rng = self.config, carry.t, carry.buffer, carry.rng
+        if not (t > c.start_steps and len(buffer) >= c.batch_size):
+            return
+        if c.update_every > 1:
+            if t % c.update_every == 0:
+                # update_every updates in one call (Spinning Up's schedule; off by default), each on
+                # its own mini-batch drawn now (step 4), dispatched asynchronously.
+                batches = buffer.sample(rng, c.batch_size, rounds=c.update_every)
+                carry.state, m, new_actor = self._update_round(carry.state, batches)
+                self._updates += c.update_every
+                self._metrics.append(m)
+                if c.overlap_updates:
+                    # Explore with the previous round's actor while this round runs on the device.
+                    carry.acting, self._newest_actor = jax.device_get(self._newest_actor), new_actor
+                else:
+                    carry.acting = jax.device_get(new_actor)  # waits for the round
+            return
+        batch = buffer.sample(rng, c.batch_size)  # step 4
+        early = None
+        if (self._updates + 1) % c.policy_delay:
+            # This update leaves the actor as it is (step 13 runs every policy_delay-th update), so the
+            # next action is the same before and after it: dispatch it first, and the env steps on the
+            # host while the update runs on the device.
+            early = self._act(carry.state.actor, carry.episode.obs)
+        # Steps 4-15, dispatched asynchronously; also returns pi(s') with the updated actor.
+        carry.state, m, ahead = self._update_and_act(carry.state, batch, carry.episode.obs)
+        self._ahead = early if early is not None else ahead
+        self._updates += 1
+        self._metrics.append(m)
 
 
 def _eval_env(env_like: EnvLike) -> Any:

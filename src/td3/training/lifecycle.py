@@ -32,7 +32,8 @@ from typing import Any, Protocol
 import numpy as np
 
 from td3.agent.config import TD3Config
-from td3.agent.update import TD3, TrainState
+from td3.agent.learners import Learner
+from td3.agent.update import TrainState
 from td3.errors import CheckpointError, ConfigError, TD3Error, WriteError, write_error
 from td3.store import checkpoint, rundir
 from td3.store.logs import Progress, RunLogger
@@ -46,7 +47,7 @@ class TrainResult:
     """What ``train`` and ``resume`` return."""
 
     run_dir: Path
-    agent: TD3
+    agent: Learner
     state: TrainState
     steps: int
     eval_returns: np.ndarray
@@ -56,7 +57,8 @@ class TrainResult:
 
     def policy(self) -> Policy:
         """The deterministic policy, mapping observations to actions in the env's own units."""
-        return Policy(self.agent, self.state.actor, self.action_low, self.action_high, self.state.obs_norm)
+        deployed = self.agent.deployed(self.state)
+        return Policy(self.agent, deployed, self.action_low, self.action_high, self.state.obs_norm)
 
 
 @dataclass(frozen=True)
@@ -138,7 +140,7 @@ class Session:
 class Loop(Protocol):
     """What a training loop supplies; ``Carry`` is whatever state it carries between chunks."""
 
-    agent: TD3
+    agent: Learner
     config: TD3Config
 
     def fresh(self) -> Any:

@@ -218,6 +218,11 @@ def chunk_steps(config: TD3Config) -> int:
 
 
 def _check(config: TD3Config) -> None:
+    if config.algorithm != "td3":
+        raise ConfigError(
+            f"{config.algorithm} runs on the classic loop (one Gymnasium env, e.g. playground-gym:TASK); "
+            "the vectorized loop has no prioritized device buffer or policy checkpoints"
+        )
     if config.update_every != 1 or config.overlap_updates:
         raise ConfigError(
             "the vectorized loop runs updates_per_step updates after each step of all envs; "

@@ -93,6 +93,11 @@ def actor_layers(run_dir: str | Path) -> tuple[list[tuple[np.ndarray, np.ndarray
     from td3.use.policy import load
 
     loaded = load(run_dir)  # checks config.json and the checkpoint; raises RunDirError/CheckpointError
+    if loaded.config.algorithm != "td3":
+        raise ExportError(
+            f"{run_dir} is a {loaded.config.algorithm} run; td3 export writes TD3's actor only so far "
+            "(use td3.load(DIR).policy from Python, or td3 eval and td3 video)"
+        )
     params = jax.device_get(loaded.policy.actor)["params"]["MLP_0"]
     layers = []
     for i in range(len(params)):

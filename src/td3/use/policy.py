@@ -12,12 +12,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from td3.agent.config import TD3Config
+from td3.agent.learners import Learner, learner
 from td3.agent.normalize import ObsNorm
-from td3.agent.update import TD3, TrainState
+from td3.agent.update import TrainState
 from td3.errors import CheckpointError
 from td3.store import checkpoint, rundir
 
-_act = jax.jit(TD3.policy, static_argnums=0)
+_act = jax.jit(lambda agent, params, obs_norm, obs: agent.policy(params, obs_norm, obs), static_argnums=0)
 
 
 class Policy:
@@ -28,7 +29,7 @@ class Policy:
     """
 
     def __init__(
-        self, agent: TD3, actor: Any, low: np.ndarray, high: np.ndarray, obs_norm: ObsNorm | None = None
+        self, agent: Learner, actor: Any, low: np.ndarray, high: np.ndarray, obs_norm: ObsNorm | None = None
     ) -> None:
         self.agent, self.actor, self.obs_norm = agent, actor, obs_norm
         self.low, self.high = np.asarray(low, np.float32), np.asarray(high, np.float32)
@@ -59,7 +60,7 @@ class Loaded:
     step: int
 
 
-def train_state_from(agent: TD3, groups: dict[str, dict[str, np.ndarray]], run_dir: Path) -> TrainState:
+def train_state_from(agent: Learner, groups: dict[str, dict[str, np.ndarray]], run_dir: Path) -> TrainState:
     """The TrainState stored in a checkpoint's ``state`` group, checked against ``agent``'s networks."""
     if "state" not in groups:
         raise CheckpointError(f"checkpoint in {run_dir} holds no network state")
@@ -75,7 +76,7 @@ def load(run_dir: str | Path) -> Loaded:
     groups, meta = checkpoint.load(run_dir / "checkpoints", only=("state",))  # not the replay buffer
     config = TD3Config.from_dict(record["config"])
     spaces = record["spaces"]
-    agent = TD3(config, spaces["obs_dim"], spaces["act_dim"])
+    agent = learner(config, spaces["obs_dim"], spaces["act_dim"])
     state = train_state_from(agent, groups, run_dir)
-    policy = Policy(agent, state.actor, spaces["action_low"], spaces["action_high"], state.obs_norm)
+    policy = Policy(agent, agent.deployed(state), spaces["action_low"], spaces["action_high"], state.obs_norm)
     return Loaded(policy, config, record, int(meta["step"]))
