@@ -201,7 +201,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         default="overlap",
         help="with --update-every: overlap (overlap_updates=true), rounds (false) or both, comma-separated",
     )
+    p.add_argument(
+        "--td7",
+        action="store_true",
+        help="also train td3's td7 preset (each dtype; its updates run in bursts at episode ends, so give "
+        "--steps of a few episodes, e.g. 3000)",
+    )
     p.add_argument("--json", type=Path, help="also write the figures as JSON here")
+    p.add_argument("--algorithm", default="td3", help=argparse.SUPPRESS)  # internal: a worker's learner
     for hidden in ("--worker", "--result", "--barrier", "--dtype"):  # internal: a subprocess's job
         p.add_argument(hidden, help=argparse.SUPPRESS)
     for hidden in ("--seed", "--cpu", "--parties"):
@@ -223,6 +230,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args.variants = [Variant(d) for d in args.dtypes]
     for schedule in schedules if args.update_every else []:
         args.variants += [Variant(d, args.update_every, schedule == "overlap") for d in args.dtypes]
+    if args.td7:
+        args.variants += [Variant(d, algorithm="td7") for d in args.dtypes]
     return args
 
 

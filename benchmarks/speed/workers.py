@@ -33,31 +33,41 @@ ANT_OBS, ANT_ACT = 105, 8
 
 @dataclass(frozen=True)
 class Variant:
-    """A td3 setting the benchmark trains: matmul dtype and update schedule (rounds, overlap)."""
+    """A td3 setting the benchmark trains: learner, matmul dtype and update schedule (rounds, overlap)."""
 
     dtype: str = "float32"
     update_every: int = 1
     overlap: bool = False
+    algorithm: str = "td3"  # or "td7": the td7 preset's learner and schedule (bursts at episode ends)
 
     @property
     def key(self) -> str:
-        """Result key: "td3" (float32, the paper's schedule), "td3_bf16", "td3_bf16_overlap10", ..."""
-        key = "td3" if self.dtype == "float32" else "td3_bf16"
+        """Result key: "td3" (float32, the paper's schedule), "td3_bf16", "td3_bf16_overlap10", "td7", ..."""
+        key = self.algorithm if self.dtype == "float32" else f"{self.algorithm}_bf16"
         if self.update_every > 1:
             key += f"_{'overlap' if self.overlap else 'rounds'}{self.update_every}"
         return key
 
     @property
     def label(self) -> str:
-        text = f"td3 ({self.dtype} matmuls"
+        text = (
+            f"td3 {self.algorithm} ({self.dtype} matmuls"
+            if self.algorithm != "td3"
+            else f"td3 ({self.dtype} matmuls"
+        )
         if self.update_every > 1:
             text += f", update_every={self.update_every}" + (", overlap" if self.overlap else "")
         return text + ")"
 
     def cli(self) -> list[str]:
-        return ["--dtype", self.dtype, "--update-every", str(self.update_every)] + (
-            ["--overlap"] if self.overlap else []
-        )
+        return [
+            "--dtype",
+            self.dtype,
+            "--update-every",
+            str(self.update_every),
+            "--algorithm",
+            self.algorithm,
+        ] + (["--overlap"] if self.overlap else [])
 
 
 def td3_key(dtype: str) -> str:
@@ -99,6 +109,7 @@ def worker_td3(
         matmul_dtype=variant.dtype,
         update_every=variant.update_every,
         overlap_updates=variant.overlap,
+        algorithm=variant.algorithm,  # td7's other settings are its fields' defaults
     )
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="td3-bench-") as tmp:
@@ -203,7 +214,7 @@ def run_worker(args: argparse.Namespace) -> None:
     ph = Phases(args.start_steps, args.warmup, args.steps)
     if args.worker == "td3":
         barrier = file_barrier(args.barrier, args.parties, str(args.seed)) if args.barrier else None
-        variant = Variant(args.dtype or "float32", args.update_every or 1, bool(args.overlap))
+        variant = Variant(args.dtype or "float32", args.update_every or 1, bool(args.overlap), args.algorithm)
         result = worker_td3(args.env, ph, args.seed, barrier, variant)
     elif args.worker in PEERS:
         result = worker_peer(args.worker, args.env, ph, args.seed)

@@ -16,6 +16,8 @@ on a CPU (benchmarks/lap_sampling.py measures both).
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -86,17 +88,10 @@ class PrioritizedReplay(ReplayBuffer):
         leaves are the capacity rounded up to a power of two, and as many inner nodes)."""
         return ReplayBuffer.row_bytes(obs_dim, act_dim) + 32
 
-    def add(
-        self,
-        obs: np.ndarray,
-        action: np.ndarray,
-        reward: float,
-        next_obs: np.ndarray,
-        terminated: bool,
-        truncated: bool = False,
-    ) -> None:
+    def add(self, *transition: Any, **flags: Any) -> None:
+        """ReplayBuffer.add (same arguments); the new row's priority is the highest seen so far."""
         i = self.pos
-        super().add(obs, action, reward, next_obs, terminated, truncated)
+        super().add(*transition, **flags)
         self.tree.set(np.array([i]), np.array([self.max_priority]))
 
     def sample_prioritized(self, rng: np.random.Generator, batch_size: int) -> tuple[Batch, np.ndarray]:
@@ -114,6 +109,15 @@ class PrioritizedReplay(ReplayBuffer):
     def reset_max_priority(self) -> None:
         """The highest priority seen becomes the highest one stored (at every hard target copy)."""
         self.max_priority = float(self.tree.values(self.size).max()) if self.size else 1.0
+
+    @staticmethod
+    def layout(
+        capacity: int, obs_dim: int, act_dim: int
+    ) -> dict[str, tuple[np.dtype, tuple[int | None, ...], int]]:
+        out = ReplayBuffer.layout(capacity, obs_dim, act_dim)
+        out["priority"] = (np.dtype(np.float64), (None,), capacity)
+        out["max_priority"] = (np.dtype(np.float64), (), 1)
+        return out
 
     def arrays(self) -> dict[str, np.ndarray]:
         out = super().arrays()

@@ -153,6 +153,19 @@ def act_on_host(actor: dict, obs: np.ndarray) -> np.ndarray:
     return np.tanh(x)
 
 
+def ensemble(module: type[nn.Module], size: int) -> type[nn.Module]:
+    """``size`` independent copies of ``module`` evaluated as one batched module: parameters stacked on a
+    leading axis, inputs shared, outputs stacked (the twin critics of TD3 and TD7)."""
+    return nn.vmap(
+        module,
+        variable_axes={"params": 0},
+        split_rngs={"params": True},
+        in_axes=None,
+        out_axes=0,
+        axis_size=size,
+    )
+
+
 class Critics(nn.Module):
     """``num_critics`` independent Q(s, a) networks, evaluated as one batched module.
 
@@ -167,13 +180,6 @@ class Critics(nn.Module):
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
-        ensemble = nn.vmap(
-            MLP,
-            variable_axes={"params": 0},
-            split_rngs={"params": True},
-            in_axes=None,
-            out_axes=0,
-            axis_size=self.num_critics,
-        )
-        out = ensemble(self.hidden_sizes, self.outputs, self.matmul_dtype)(jnp.concatenate([obs, action], -1))
+        critics = ensemble(MLP, self.num_critics)(self.hidden_sizes, self.outputs, self.matmul_dtype)
+        out = critics(jnp.concatenate([obs, action], -1))
         return out[..., 0] if self.outputs == 1 else out

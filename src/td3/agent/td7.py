@@ -36,7 +36,7 @@ from flax import struct
 
 from td3.agent import lap
 from td3.agent.config import TD3Config
-from td3.agent.networks import Linear
+from td3.agent.networks import Linear, ensemble
 from td3.agent.sale import Encoder, avg_l1_norm, encoder_loss
 from td3.agent.update import Batch
 
@@ -85,15 +85,7 @@ class TD7Critics(nn.Module):
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array, zsa: jax.Array | None, zs: jax.Array | None):
-        ensemble = nn.vmap(
-            TD7Critic,
-            variable_axes={"params": 0},
-            split_rngs={"params": True},
-            in_axes=None,
-            out_axes=0,
-            axis_size=2,
-        )
-        return ensemble(self.hidden, self.matmul_dtype)(obs, action, zsa, zs)
+        return ensemble(TD7Critic, 2)(self.hidden, self.matmul_dtype)(obs, action, zsa, zs)
 
 
 class TD7State(struct.PyTreeNode):
