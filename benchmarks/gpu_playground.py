@@ -1,9 +1,12 @@
 """The vectorized loop on a GPU: env-steps/s, updates/s and the return reached in a fixed wall-clock time.
 
-For whoever is lent a GPU, from the repository root (under 10 minutes in all with the default 300 s)::
+On a GPU machine that reaches no package index (the one lent to this project: Python 3.12 with jax 0.11.2
+for CUDA, flax and optax, no gymnasium, MuJoCo, MJX or Playground), ``benchmarks/gpu/run.sh`` runs this
+script after installing the wheels that ``benchmarks/gpu/prepare.sh`` downloaded beforehand (docs/vector.md,
+"On a GPU"). Where pip reaches an index, from the repository root (under 10 minutes with the default 300 s)::
 
-    pip install -e ".[playground]" "jax[cuda12]==0.10.2"     # the CUDA 12 wheels of the pinned jax
-    python benchmarks/gpu_playground.py                        # CheetahRun, --preset fast, 300 s
+    pip install -e ".[playground]" "jax[cuda13]==0.11.2"   # the jax that run.sh meets on the GPU image
+    python benchmarks/gpu_playground.py                    # CheetahRun, --preset fast, 300 s
 
     python benchmarks/gpu_playground.py --budget 120 --set num_envs=4096 --out runs/gpu_4096
 
@@ -54,7 +57,7 @@ def main() -> int:
     if devices[0].platform != "gpu" and not args.allow_cpu:
         print(
             f"gpu_playground: error: JAX sees no GPU (devices: {', '.join(map(str, devices))}); install the "
-            'CUDA wheels (pip install "jax[cuda12]==0.10.2") on a machine with an NVIDIA GPU, or pass '
+            'CUDA wheels of JAX (pip install "jax[cuda13]") on a machine with an NVIDIA GPU, or pass '
             "--allow-cpu for a smoke check",
             file=sys.stderr,
         )

@@ -86,6 +86,21 @@ def test_evaluation_and_load_use_the_checkpoint_policy(tmp_path) -> None:
     assert record["config"]["algorithm"] == "td7"
     with pytest.raises(td3.ExportError, match="is a td7 run"):
         td3.export(tmp_path / "r", tmp_path / "p.onnx")
+    # td3 eval runs the checkpoint policy: its returns equal those of the deployed parameters' policy.
+    from td3.use.evaluate import evaluate_run
+
+    returns, lengths, step = evaluate_run(tmp_path / "r", episodes=2, seed=1000)
+    assert step == 1000 and list(lengths) == [200, 200]
+    env = gym.make("Pendulum-v1")
+    by_hand = []
+    for i in range(2):
+        o, _ = env.reset(seed=1000 + i)
+        total, done = 0.0, False
+        while not done:
+            o, r, term, trunc, _ = env.step(loaded.policy(np.asarray(o, np.float32)))
+            total, done = total + r, term or trunc
+        by_hand.append(total)
+    np.testing.assert_allclose(returns, by_hand, rtol=1e-3)  # a batch of 10 rows rounds a little otherwise
 
 
 def test_the_vectorized_loop_refuses_td7_in_one_line() -> None:
