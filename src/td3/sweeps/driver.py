@@ -29,7 +29,6 @@ from __future__ import annotations
 import os
 import re
 import shutil
-import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -61,26 +60,6 @@ def _import_tune() -> Any:
     except ImportError:
         raise ConfigError(RAY_MISSING) from None
     return tune
-
-
-# Ray binds its servers (GCS, raylet, object manager, every worker's gRPC server) to the node's IP, which
-# on Linux is the address other machines reach; only where Ray thinks clusters are off (its default on
-# macOS and Windows, this variable on Linux) is the node 127.0.0.1, and then every server binds to loopback.
-# Read when Ray is imported, so it is set before the first import, and only for a local sweep.
-_LOCAL_ONLY = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
-
-
-def _local_only(address: str | None) -> None:
-    """A local sweep's Ray listens on loopback only: set _LOCAL_ONLY before Ray is imported (unless the
-    user set it). A cluster sweep in a process whose Ray was imported that way is refused in one line."""
-    if address is None:
-        if "ray" not in sys.modules:
-            os.environ.setdefault(_LOCAL_ONLY, "0")
-    elif os.environ.get(_LOCAL_ONLY) == "0" and "ray" in sys.modules:
-        raise ConfigError(
-            "this Python process ran a local sweep, whose Ray listens on loopback only; run the "
-            f"--address sweep in a new process (or unset {_LOCAL_ONLY})"
-        )
 
 
 def _start_ray(address: str | None, cpus: int | None, cpus_per_trial: int, quiet: bool) -> None:
@@ -118,7 +97,7 @@ def _finished(run_dir: Path, steps: int) -> bool:
     status = read_status(run_dir)
     state = status.get("status")
     if state == "complete":
-        return status.get("step") == steps
+        return int(status.get("step", -1)) == steps
     return state == "failed" or (state == "interrupted" and "stopped early" in status.get("message", ""))
 
 
@@ -201,7 +180,6 @@ def _error_line(error: BaseException) -> str:
 
 def _run(out: Path, spec: dict[str, Any], address: str | None, cpus: int | None, quiet: bool) -> Summary:
     """Run the trials the sweep's files say are not finished (all of them, the first time)."""
-    _local_only(address)
     _import_tune()
     import ray
 
