@@ -53,3 +53,17 @@ def require(reason: str | None) -> None:
 
 def pytest_runtest_setup(item: pytest.Item) -> None:
     require(missing(item))
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory: pytest.TempPathFactory):
+    """A finished tiny Pendulum-v1 run (tests/tiny_pendulum.py's config, 400 steps, one checkpoint at 400):
+    the real files that test_hostile_files.py and test_fuzz.py damage copies of. Never modify it."""
+    import tiny_pendulum
+
+    import td3
+
+    out = tmp_path_factory.mktemp("tiny") / "run"
+    config = tiny_pendulum.tiny(eval_every=400, checkpoint_every=400, log_every=400)
+    td3.train("Pendulum-v1", config, steps=400, seed=0, out=out, progress=False)
+    return out

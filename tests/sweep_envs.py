@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
+import json
+import os
+import time
+from pathlib import Path
+
 import gymnasium as gym
 import numpy as np
 
@@ -14,13 +20,28 @@ if "NanPoint-v0" not in gym.registry:
     )
 
 
-class FlatEnv(gym.Env):
-    """One step of reward ``reward`` after another, 20 to an episode: every return is 20 * reward."""
+AFTER = "TD3_TEST_RUN_AFTER"  # a status.json that SunkAfter-v0 waits to say complete
 
-    def __init__(self, reward: float = 0.0):
+
+class FlatEnv(gym.Env):
+    """One step of reward ``reward`` after another, 20 to an episode: every return is 20 * reward.
+
+    ``after``: make the env only once the run whose status.json the environment variable AFTER names is
+    complete (up to 10 minutes): a trial that comes second whichever order the scheduler starts it in.
+    """
+
+    def __init__(self, reward: float = 0.0, after: bool = False):
         self.observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
         self.reward, self.t = reward, 0
+        if after:
+            status = Path(os.environ[AFTER])  # a KeyError here: the variable did not reach the Ray worker
+            deadline = time.monotonic() + 600
+            while time.monotonic() < deadline:
+                with contextlib.suppress(OSError, ValueError):
+                    if json.loads(status.read_text()).get("status") == "complete":
+                        break
+                time.sleep(0.2)
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
@@ -32,6 +53,10 @@ class FlatEnv(gym.Env):
         return np.zeros(1, np.float32), self.reward, False, self.t >= 20, {}
 
 
-for _name, _reward in (("Flat-v0", 0.0), ("Sunk-v0", -1.0)):
+for _name, _kwargs in (
+    ("Flat-v0", {"reward": 0.0}),
+    ("Sunk-v0", {"reward": -1.0}),
+    ("SunkAfter-v0", {"reward": -1.0, "after": True}),
+):
     if _name not in gym.registry:
-        gym.register(_name, entry_point=FlatEnv, kwargs={"reward": _reward})
+        gym.register(_name, entry_point=FlatEnv, kwargs=_kwargs)

@@ -330,6 +330,108 @@ def test_numpy_policy_refuses_other_files(tmp_path) -> None:
         numpy_policy(tmp_path / "missing.npz")
 
 
+def td7_float64(arrays: dict[str, np.ndarray], obs: np.ndarray) -> np.ndarray:
+    """The td7 policy's tanh output in float64 from the exported weights, written out from the paper's
+    definitions (z_s = AvgL1Norm(f(s)), f with ELU; the actor's AvgL1Norm-ed first layer joined with z_s)."""
+
+    def dense(prefix: str, i: int, x: np.ndarray) -> np.ndarray:
+        return x @ arrays[f"{prefix}kernel_{i}"].astype(np.float64) + arrays[f"{prefix}bias_{i}"]
+
+    def norm(x: np.ndarray) -> np.ndarray:
+        return x / np.maximum(np.mean(np.abs(x), -1, keepdims=True), 1e-8)
+
+    elu = lambda x: np.where(x > 0, x, np.expm1(np.minimum(x, 0)))  # noqa: E731
+    x = obs.astype(np.float64)
+    zs = norm(dense("encoder_", 2, elu(dense("encoder_", 1, elu(dense("encoder_", 0, x))))))
+    h = np.concatenate([norm(dense("", 0, x)), zs], -1)
+    return np.tanh(dense("", 3, np.maximum(dense("", 2, np.maximum(dense("", 1, h), 0)), 0)))
+
+
+@pytest.fixture(scope="module")
+def td7_run(tmp_path_factory) -> Path:
+    """A td7 run on the asymmetric-bounds env whose checkpoint policy is no longer the current actor."""
+    from td3.agent.config import preset
+
+    out = tmp_path_factory.mktemp("export") / "td7"
+    config = preset(
+        "td7",
+        hidden_sizes=(32, 32),
+        zs_dim=16,
+        encoder_hidden=32,
+        start_steps=100,
+        batch_size=32,
+        eval_every=10_000,
+        eval_episodes=1,
+        checkpoint_after=200,
+        checkpoint_episodes=1,
+        target_update_rate=20,
+    )
+    td3.train(ASYM_ID, config, steps=400, out=out, progress=False)
+    return out
+
+
+@needs_ort
+def test_a_td7_export_carries_the_encoder_and_equals_the_checkpoint_policy(td7_run, tmp_path) -> None:
+    """ONNX, npz and td3.load's policy against a float64 evaluation of the same weights. Every one of the
+    seven float32 layers adds a relative error of at most about (n + 1) u (n <= 48 inputs here), AvgL1Norm
+    keeps relative errors relative, and tanh is 1-Lipschitz: 2^-14 of the tanh output's range is a hundred
+    times the worst case, while a wrong layer, a missing encoder or the wrong actor is off by far more
+    (measured: float32 against float64 within 5e-7)."""
+    import jax
+
+    loaded = td3.load(td7_run)
+    policy = loaded.policy
+    exported = td3.export(td7_run, tmp_path / "p.onnx")
+    meta = exported.metadata
+    assert meta["architecture"] == "td7" and meta["algorithm"] == "td7" and meta["policy"] == "checkpoint"
+    assert meta["encoder_sizes"] == [32, 32, 16] and meta["hidden_sizes"] == [32, 32, 32]  # l0, l1, l2
+    assert read_metadata(exported.path) == meta
+    from td3.use.export import policy_arrays
+
+    arrays, _ = policy_arrays(td7_run)
+    deployed = jax.device_get(policy.actor)
+    np.testing.assert_array_equal(arrays["encoder_kernel_0"], deployed["encoder"]["params"]["zs1"]["kernel"])
+    np.testing.assert_array_equal(arrays["kernel_1"], deployed["actor"]["params"]["Linear_1"]["kernel"])
+
+    obs = observations(loaded.record["spaces"]["obs_dim"])
+    scale, offset = (policy.high - policy.low) / 2, (policy.high + policy.low) / 2
+    want = td7_float64(arrays, obs) * scale + offset
+    bound = np.broadcast_to(2.0**-14 * scale, want.shape)
+    onnx_out = ort_session(exported.path).run(None, {"obs": obs})[0]
+    npz_out = numpy_policy(td3.export(td7_run, tmp_path / "p.npz").path)(obs)
+    for got in (onnx_out, npz_out, policy(obs)):
+        assert got.dtype == np.float32 and got.shape == want.shape
+        assert_close(got, want, bound)
+    assert np.all(onnx_out >= policy.low) and np.all(onnx_out <= policy.high)
+    # the checkpoint policy, not the current actor: the run's last actor acts differently
+    from td3.agent.td7 import act_on_host
+    from td3.store import checkpoint
+    from td3.use.policy import train_state_from
+
+    groups, _ = checkpoint.load(td7_run / "checkpoints", only=("state",))
+    state = jax.device_get(train_state_from(policy.agent, groups, td7_run))
+    current = act_on_host({"actor": state.actor, "encoder": state.fixed_encoder}, obs) * scale + offset
+    assert np.abs(current - want).max() > 1e-2
+    returns, _, _ = evaluate_run(td7_run, episodes=3, seed=1000)
+    session = ort_session(exported.path)
+    for i, ret in enumerate(returns):
+        got, _, _ = episode(ASYM_ID, lambda o: session.run(None, {"obs": o})[0], 1000 + i)
+        assert got == pytest.approx(ret, rel=1e-5, abs=1e-6)
+
+
+def test_an_npz_export_from_before_td7_still_loads(asym_run, tmp_path) -> None:
+    """Exports written before the architecture key existed are TD3 actors."""
+    path = td3.export(asym_run, tmp_path / "p.npz").path
+    with np.load(path, allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files}
+    meta = json.loads(str(arrays["metadata"]))
+    want = numpy_policy(path)(observations(2, 5))
+    del meta["architecture"], meta["algorithm"]
+    arrays["metadata"] = np.array(json.dumps(meta))
+    np.savez(tmp_path / "old.npz", **arrays)
+    np.testing.assert_array_equal(numpy_policy(tmp_path / "old.npz")(observations(2, 5)), want)
+
+
 def test_import_td3_does_not_import_onnx() -> None:
     import subprocess
 

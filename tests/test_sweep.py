@@ -7,10 +7,12 @@ processes that it started (found by that folder), never every Ray process of the
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
 import json
 import os
+import secrets
 import shutil
 import signal
 import socket
@@ -72,6 +74,23 @@ def ray_pids(tag: str) -> list[int]:
         grew = bool(children)
         found |= children
     return sorted(found)
+
+
+def listening(pids: set[int]) -> set[str]:
+    """The local addresses on which any of ``pids`` listens for TCP (``ss -ltnp``)."""
+    out = subprocess.run(["ss", "-ltnpH"], capture_output=True, text=True, check=True).stdout
+    return {line.split()[3] for line in out.splitlines() if any(f"pid={pid}," in line for pid in pids)}
+
+
+def descendants(pid: int) -> set[int]:
+    procs = _procs()
+    found = {pid}
+    grew = True
+    while grew:
+        children = {p for p, (ppid, _) in procs.items() if ppid in found} - found
+        grew = bool(children)
+        found |= children
+    return found
 
 
 def kill_ray(tag: str) -> None:
@@ -364,12 +383,36 @@ def test_cluster_by_address_and_a_trial_that_fails_on_its_own(
     grid_sweep, ray_tmp: str, tmp_path: Path
 ) -> None:
     ref, _, _ = grid_sweep
+    # The cluster runs with Ray's token authentication (on by default since Ray 2.61), its token in a file of
+    # the test's own, never the user's ~/.ray/auth_token.
     env = env_for(ray_tmp)
+    token = tmp_path / "auth_token"
+    token.write_text(secrets.token_hex(32))
+    token.chmod(0o600)
+    env["RAY_AUTH_TOKEN_PATH"] = str(token)
     port = free_port()
     ray = Path(sys.executable).with_name("ray")
     start = [str(ray), "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port)]
     start += ["--num-cpus", "2", "--include-dashboard", "false", "--disable-usage-stats"]
     subprocess.run(start, env=env, check=True, capture_output=True, timeout=120)
+    # Without the token, or with another one, the driver is refused in one line that says what to do.
+    wrong = tmp_path / "wrong_token"
+    wrong.write_text(secrets.token_hex(32))
+    for path in (wrong, tmp_path / "no_token"):
+        refused = tmp_path / f"refused_{path.name}"
+        args = ["Pendulum-v1", "--seeds", "0", *SET_ARGS, "--steps", str(STEPS), "--out", str(refused)]
+        args += ["--address", f"127.0.0.1:{port}"]
+        result = subprocess.run(
+            [sys.executable, "-m", "td3.cli", "sweep", *args, "--quiet"],
+            env={**env, "RAY_AUTH_TOKEN_PATH": str(path)},
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        errors = [line for line in result.stderr.splitlines() if line.startswith("td3: error: ")]
+        assert result.returncode == 2 and len(errors) == 1, result.stderr
+        assert "wants its token" in errors[0] and f"td3 sweep --resume {refused}" in errors[0]
+        assert "Traceback" not in result.stderr and not (refused / "Pendulum-v1").exists()
     out = tmp_path / "sweep"
     args = ["Pendulum-v1", "sweep_envs:NanPoint-v0", "--seeds", "0", "--grid", "critic_lr=3e-4", *SET_ARGS]
     args += ["--steps", str(STEPS), "--out", str(out), "--address", f"127.0.0.1:{port}"]
@@ -389,15 +432,30 @@ def test_cluster_by_address_and_a_trial_that_fails_on_its_own(
 
 
 def test_asha_stops_the_trailing_trial_and_the_summary_says_so(ray_tmp: str, tmp_path: Path) -> None:
-    # Two toy envs whose every return is fixed (0 and -20), run one after the other: at ASHA's first rung
-    # the second trails the first, so ASHA stops it.
+    # Two toy envs whose every return is fixed (0 and -20). Asynchronous ASHA stops a trial at a rung only
+    # against results already recorded there, so the -20 trial must reach its first rung after the 0 one:
+    # both run at once (--cpus 2) and the -20 env is made only once the 0 trial is complete, whichever
+    # order Tune starts them in (with one CPU and Tune's order the test once failed under load).
     out = tmp_path / "sweep"
-    args = ["sweep_envs:Flat-v0", "sweep_envs:Sunk-v0", "--seeds", "0", *SET_ARGS, "--steps", str(STEPS)]
-    args += ["--scheduler", "asha", "--out", str(out), "--cpus", "1"]
-    driver = td3_sweep(args, env_for(ray_tmp))
-    assert driver.wait(timeout=300) == 0
+    args = ["sweep_envs:Flat-v0", "sweep_envs:SunkAfter-v0", "--seeds", "0", *SET_ARGS, "--steps", str(STEPS)]
+    args += ["--scheduler", "asha", "--out", str(out), "--cpus", "2"]
+    env = env_for(ray_tmp)
+    env["TD3_TEST_RUN_AFTER"] = str(out / "sweep_envs_Flat-v0" / "fujimoto" / "s0" / "status.json")
+    driver = td3_sweep(args, env)
+    # While it runs: a local sweep's Ray (driver, GCS, raylet, workers, agents) listens on loopback only.
+    addresses: set[str] = set()
+    deadline = time.time() + 300
+    while driver.poll() is None and time.time() < deadline and shutil.which("ss"):
+        with contextlib.suppress(subprocess.CalledProcessError):
+            addresses |= listening(set(ray_pids(ray_tmp)) | descendants(driver.pid))
+        time.sleep(1.0)
+    assert driver.wait(timeout=max(1, deadline - time.time())) == 0
+    if shutil.which("ss"):
+        assert addresses, "no listening socket of the sweep's Ray was seen"
+        exposed = {a for a in addresses if not a.startswith(("127.", "[::ffff:127.", "[::1]"))}
+        assert not exposed, f"a local sweep's Ray listens beyond loopback: {sorted(exposed)}"
     rows = summary_rows(out)
-    flat, sunk = rows[("sweep_envs:Flat-v0", "fujimoto")], rows[("sweep_envs:Sunk-v0", "fujimoto")]
+    flat, sunk = rows[("sweep_envs:Flat-v0", "fujimoto")], rows[("sweep_envs:SunkAfter-v0", "fujimoto")]
     assert (flat["seeds_done"], flat["stopped_early"], float(flat["final_mean"])) == ("1", "0", 0.0)
     assert (sunk["seeds_done"], sunk["stopped_early"], sunk["failed"], sunk["final_mean"]) == (
         "0",
@@ -405,7 +463,7 @@ def test_asha_stops_the_trailing_trial_and_the_summary_says_so(ray_tmp: str, tmp
         "0",
         "",
     )
-    sunk_dir = out / "sweep_envs_Sunk-v0" / "fujimoto" / "s0"
+    sunk_dir = out / "sweep_envs_SunkAfter-v0" / "fujimoto" / "s0"
     status = json.loads((sunk_dir / "status.json").read_text())
     assert status["status"] == "interrupted" and "stopped early" in status["message"]
     assert status["step"] < STEPS and [float(r["return_mean"]) for r in eval_rows(sunk_dir)][-1] == -20.0

@@ -196,3 +196,35 @@ def test_trials_take_free_cores_wait_for_one_and_never_go_unpinned(tmp_path: Pat
     for p in holders:
         p.wait(timeout=60)
     assert waiting.communicate(timeout=60)[0].split()[1] == "True"
+
+
+def test_a_local_sweep_keeps_ray_on_loopback_and_a_later_cluster_sweep_in_its_process_is_refused(
+    monkeypatch,
+) -> None:
+    """A local sweep sets RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0 before Ray's import (Ray then binds every
+    server to 127.0.0.1); a value from the environment is left as it is; an --address sweep in a process
+    whose Ray was imported that way is refused in one line, and one before that import is not."""
+    import types
+
+    from td3.sweeps import driver
+
+    monkeypatch.setenv(driver._LOCAL_ONLY, "x")
+    monkeypatch.delenv(driver._LOCAL_ONLY)
+    monkeypatch.setattr(driver, "_set_here", [])
+    monkeypatch.delitem(sys.modules, "ray", raising=False)
+    driver._local_only("10.0.0.1:6379")  # a cluster sweep first: nothing set, nothing refused
+    assert driver._LOCAL_ONLY not in os.environ
+    driver._local_only(None)
+    assert os.environ[driver._LOCAL_ONLY] == "0"
+    driver._local_only("10.0.0.1:6379")  # Ray not imported yet: it will make ordinary nodes
+    monkeypatch.setitem(sys.modules, "ray", types.ModuleType("ray"))
+    with pytest.raises(ConfigError, match="run the --address sweep in a new process"):
+        driver._local_only("10.0.0.1:6379")
+    # The user's own setting is theirs: td3 neither overrides it nor refuses a cluster sweep for it.
+    monkeypatch.setattr(driver, "_set_here", [])
+    monkeypatch.delitem(sys.modules, "ray")
+    monkeypatch.setenv(driver._LOCAL_ONLY, "1")
+    driver._local_only(None)
+    assert os.environ[driver._LOCAL_ONLY] == "1"
+    monkeypatch.setitem(sys.modules, "ray", types.ModuleType("ray"))
+    driver._local_only("10.0.0.1:6379")

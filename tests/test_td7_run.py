@@ -84,8 +84,6 @@ def test_evaluation_and_load_use_the_checkpoint_policy(tmp_path) -> None:
     np.testing.assert_allclose(loaded.policy(obs), result.policy()(obs), rtol=0, atol=0)
     record = json.loads((tmp_path / "r" / "config.json").read_text())
     assert record["config"]["algorithm"] == "td7"
-    with pytest.raises(td3.ExportError, match="is a td7 run"):
-        td3.export(tmp_path / "r", tmp_path / "p.onnx")
     # td3 eval runs the checkpoint policy: its returns equal those of the deployed parameters' policy.
     from td3.use.evaluate import evaluate_run
 

@@ -407,7 +407,8 @@ def export_(
     """Export the deterministic policy for use without JAX: ONNX (onnxruntime, C++, browsers) or npz.
 
     Observation in, action out in the env's own units, float32, any batch size; the file carries the
-    env id, spaces, checkpoint step and config digest. ONNX needs pip install -e ".[export]".
+    env id, spaces, checkpoint step and config digest. A td7 run exports its checkpoint policy with the
+    state encoder it reads. ONNX needs pip install -e ".[export]".
     """
     from td3.use.export import export, infer_format
 

@@ -186,7 +186,10 @@ def _check_types(cfg: TD3Config) -> None:
         if tp is float:
             ok = isinstance(value, (int, float)) and not isinstance(value, bool)
             if ok:
-                object.__setattr__(cfg, f.name, float(value))
+                try:
+                    object.__setattr__(cfg, f.name, float(value))
+                except OverflowError:  # an integer beyond any float (config.json can hold one)
+                    ok = False
         elif tp is int:
             ok = isinstance(value, int) and not isinstance(value, bool)
         elif tp is str:

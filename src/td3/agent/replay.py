@@ -108,8 +108,30 @@ class ReplayBuffer:
             self.obs[self.obs_row[idx]], self.action[idx], self.reward[idx], next_obs, self.terminated[idx]
         )
 
+    @staticmethod
+    def layout(
+        capacity: int, obs_dim: int, act_dim: int
+    ) -> dict[str, tuple[np.dtype, tuple[int | None, ...], int]]:
+        """What ``arrays()`` writes, for checking a file before reading it: {name: (dtype, shape, longest)}.
+
+        ``None`` marks the axis that grows with the rows written, at most ``longest`` long; scalars are
+        the counters and the open-episode flag.
+        """
+        rows = {"obs": capacity + 1, "final_obs": capacity}
+        out: dict[str, tuple[np.dtype, tuple[int | None, ...], int]] = {
+            name: (np.dtype(np.float32), (None, obs_dim), rows[name]) for name in _ARRAYS[:2]
+        }
+        out["action"] = (np.dtype(np.float32), (None, act_dim), capacity)
+        for name in ("reward", "terminated"):
+            out[name] = (np.dtype(np.float32), (None,), capacity)
+        for name in ("obs_row", "next_row"):
+            out[name] = (np.dtype(np.int64), (None,), capacity)
+        out.update({name: (np.dtype(np.int64), (), 1) for name in _COUNTERS})
+        out["episode_open"] = (np.dtype(np.bool_), (), 1)
+        return out
+
     def arrays(self) -> dict[str, np.ndarray]:
-        """The written part of every array, and the counters, for saving."""
+        """The written part of every array, and the counters, for saving (``layout`` says what they are)."""
         obs_rows = min(self.added + 1, self.capacity + 1)
         out = {
             "obs": self.obs[:obs_rows],

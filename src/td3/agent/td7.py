@@ -31,6 +31,7 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
 
@@ -42,6 +43,32 @@ from td3.agent.update import Batch
 
 Params = Any
 _NO_VALUE = 1e8  # the authors' initial range trackers: max = -1e8, min = 1e8 (nothing seen yet)
+
+
+def act_on_host(params: Params, obs: np.ndarray) -> np.ndarray:
+    """``TD7.act`` in numpy float32 from the host copies of {"actor": ..., "encoder": ...}: the encoder's
+    f(s) (ELU, ELU, AvgL1Norm) where the actor reads z_s, then the actor (AvgL1Norm-ed first layer, the
+    concatenation with z_s, ReLU, ReLU, tanh). Matches ``TD7.act`` to float32 rounding; an export reads it."""
+
+    def dense(layer: dict, x: np.ndarray) -> np.ndarray:
+        return x @ np.asarray(layer["kernel"]) + np.asarray(layer["bias"])
+
+    def elu(x: np.ndarray) -> np.ndarray:
+        return np.where(x > 0, x, np.expm1(np.minimum(x, 0)))
+
+    def norm(x: np.ndarray) -> np.ndarray:
+        return x / np.maximum(np.mean(np.abs(x), axis=-1, keepdims=True), np.float32(1e-8))
+
+    obs = np.asarray(obs, np.float32)
+    actor = params["actor"]["params"]
+    x = norm(dense(actor["Linear_0"], obs))
+    if params.get("encoder") is not None:
+        enc = params["encoder"]["params"]
+        zs = norm(dense(enc["zs3"], elu(dense(enc["zs2"], elu(dense(enc["zs1"], obs))))))
+        x = np.concatenate([x, zs], -1)
+    x = np.maximum(dense(actor["Linear_1"], x), 0)
+    x = np.maximum(dense(actor["Linear_2"], x), 0)
+    return np.tanh(dense(actor["Linear_3"], x)).astype(np.float32)
 
 
 class TD7Actor(nn.Module):

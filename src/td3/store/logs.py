@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from td3.errors import write_error
+from td3.errors import RunDirError, write_error
 from td3.store import rundir
 
 EVAL_COLUMNS = ("step", "return_mean", "return_std", "return_min", "return_max", "episodes", "wall_s")
@@ -59,14 +59,34 @@ class CsvLog:
 
 
 def truncate_csv(path: Path, max_step: int) -> None:
-    """Keep the header and the rows with step <= max_step; atomic (temp file, then rename)."""
+    """Keep the header and the rows with step <= max_step; atomic (temp file, then rename).
+
+    RunDirError (one line, the file left as it was) when it is not the CSV td3 writes.
+    """
     if not path.exists():
         return
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            rows = list(csv.reader(f))
+    except (UnicodeDecodeError, csv.Error) as err:
+        raise RunDirError(
+            f"{path} is not a CSV file td3 writes ({type(err).__name__}); restore or remove it, then resume"
+        ) from None
     if not rows:
         return
-    kept = [rows[0]] + [r for r in rows[1:] if r and int(r[0]) <= max_step]
+    kept = [rows[0]]
+    for i, row in enumerate(rows[1:], start=2):
+        if not row:
+            continue
+        try:
+            step = int(row[0])
+        except ValueError:
+            raise RunDirError(
+                f"{path} line {i} does not start with a step ({row[0][:40]!r}); fix or remove that line, "
+                "then resume"
+            ) from None
+        if step <= max_step:
+            kept.append(row)
     text = io.StringIO()
     csv.writer(text).writerows(kept)
     rundir.write_atomic(path, text.getvalue())

@@ -15,6 +15,7 @@ import fcntl
 import json
 import os
 import platform
+import stat
 from collections.abc import Iterator
 from importlib import metadata
 from pathlib import Path
@@ -84,16 +85,32 @@ def create(path: Path, record: dict[str, Any]) -> None:
     set_status(path, "running", step=0)
 
 
+CONFIG_MAX = 16 << 20  # bytes: config.json is a few KB; a larger one is not td3's
+
+
+def read_small(file: Path, limit: int) -> bytes:
+    """The bytes of a small regular file: RunDirError for a FIFO, device or folder (which could block
+    or never end) and for a file longer than ``limit``; OSError (FileNotFoundError...) as raised."""
+    fd = os.open(file, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+    with os.fdopen(fd, "rb", buffering=0) as f:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise RunDirError(f"{file} is not a regular file; td3 writes only regular files there")
+        data = f.read(limit + 1)
+    if len(data) > limit:
+        raise RunDirError(f"{file} is longer than td3 ever writes there ({limit:,} bytes); it is not td3's")
+    return data
+
+
 def read_config(path: Path) -> dict[str, Any]:
     """config.json of an existing run; RunDirError when the directory is not a td3 run."""
     if not path.is_dir():
         raise RunDirError(f"run directory {path} does not exist")
     file = path / "config.json"
     try:
-        record = json.loads(file.read_text())
+        record = json.loads(read_small(file, CONFIG_MAX))
     except FileNotFoundError:
         raise RunDirError(f"{path} is not a td3 run directory (no config.json)") from None
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):  # RecursionError: deeply nested JSON
         raise RunDirError(f"{file} is corrupt; it is not a td3 run config") from None
     if not isinstance(record, dict) or record.get("format") != RUN_FORMAT:
         raise RunDirError(f"{file} is not a td3 run config (format {RUN_FORMAT} expected)")

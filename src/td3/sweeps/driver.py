@@ -29,6 +29,7 @@ from __future__ import annotations
 import os
 import re
 import shutil
+import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -62,8 +63,36 @@ def _import_tune() -> Any:
     return tune
 
 
-def _start_ray(address: str | None, cpus: int | None, cpus_per_trial: int, quiet: bool) -> None:
-    """Local Ray in this process (a new instance, never a stale one) or join the cluster at ``address``."""
+# Ray binds its servers (GCS, raylet, object manager, every worker's gRPC server) to the node's IP, which
+# on Linux is the address other machines reach; only where Ray thinks clusters are off (its default on
+# macOS and Windows, this variable on Linux) is the node 127.0.0.1, and then every server binds to loopback.
+# Read when Ray is imported, so it is set before the first import, and only for a local sweep.
+_LOCAL_ONLY = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+
+
+_set_here: list[bool] = []  # whether this process set _LOCAL_ONLY for a local sweep (then imported Ray)
+
+
+def _local_only(address: str | None) -> None:
+    """A local sweep's Ray listens on loopback only: set _LOCAL_ONLY before Ray is imported (unless the
+    environment sets it). A cluster sweep in a process that did so and then imported Ray is refused in one
+    line: that process's Ray can only make loopback nodes."""
+    if address is None:
+        if "ray" not in sys.modules and _LOCAL_ONLY not in os.environ:
+            os.environ[_LOCAL_ONLY] = "0"
+            _set_here.append(True)
+    elif _set_here and "ray" in sys.modules:
+        raise ConfigError(
+            "this Python process ran a local sweep, whose Ray listens on loopback only; run the "
+            "--address sweep in a new process"
+        )
+
+
+def _start_ray(address: str | None, cpus: int | None, cpus_per_trial: int, quiet: bool, out: Path) -> None:
+    """Local Ray in this process (a new instance, never a stale one) or join the cluster at ``address``.
+
+    A cluster that refuses this driver's token, or that cannot be reached, is a one-line error that says
+    what to do; the sweep's files are written by then, so ``td3 sweep --resume OUT`` continues it."""
     import logging
 
     import ray
@@ -88,8 +117,28 @@ def _start_ray(address: str | None, cpus: int | None, cpus_per_trial: int, quiet
     }
     if address is None:
         ray.init(address="local", num_cpus=cpus, include_dashboard=False, **kwargs)
-    else:
+        return
+    from ray.exceptions import AuthenticationError
+
+    try:
         ray.init(address=address, **kwargs)
+    except AuthenticationError as err:
+        where = os.environ.get("RAY_AUTH_TOKEN_PATH") or "~/.ray/auth_token"
+        raise ConfigError(
+            f"the Ray cluster at {address} wants its token and this machine's ({where}) is missing or "
+            f"another: copy the head's token (`ray get-auth-token` there) to {where}, then "
+            f"`td3 sweep --resume {out}` ({_first_line(err)})"
+        ) from None
+    except ConnectionError as err:
+        raise ConfigError(
+            f"no Ray cluster answers at {address} ({_first_line(err)}); start it with `ray start --head` "
+            f"or fix --address, then `td3 sweep --resume {out}`"
+        ) from None
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip().splitlines()
+    return text[0].split(". ")[0][:200].rstrip(".") if text else type(err).__name__
 
 
 def _finished(run_dir: Path, steps: int) -> bool:
@@ -97,7 +146,7 @@ def _finished(run_dir: Path, steps: int) -> bool:
     status = read_status(run_dir)
     state = status.get("status")
     if state == "complete":
-        return int(status.get("step", -1)) == steps
+        return status.get("step") == steps
     return state == "failed" or (state == "interrupted" and "stopped early" in status.get("message", ""))
 
 
@@ -180,6 +229,7 @@ def _error_line(error: BaseException) -> str:
 
 def _run(out: Path, spec: dict[str, Any], address: str | None, cpus: int | None, quiet: bool) -> Summary:
     """Run the trials the sweep's files say are not finished (all of them, the first time)."""
+    _local_only(address)  # resume_sweep comes here first; sweep() has already called it
     _import_tune()
     import ray
 
@@ -187,7 +237,7 @@ def _run(out: Path, spec: dict[str, Any], address: str | None, cpus: int | None,
     if trials:
         # A previous driver's Tune state is not read back (see the module's docstring): start afresh.
         shutil.rmtree(out / TUNE_DIR, ignore_errors=True)
-        _start_ray(address, cpus, int(spec["cpus_per_trial"]), quiet)
+        _start_ray(address, cpus, int(spec["cpus_per_trial"]), quiet, out)
         try:
             results = _tuner(out, spec, trials, quiet).fit()
             _record_outcomes(out, results)
@@ -248,6 +298,7 @@ def sweep(
     out = Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise RunDirError(f"{out} already holds files; continue that sweep with `td3 sweep --resume {out}`")
+    _local_only(address)  # before Ray is first imported, just below
     _import_tune()  # the missing extra is reported before anything is made
     for env in envs:
         make_env(env).close()

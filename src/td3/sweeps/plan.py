@@ -15,6 +15,7 @@ import numpy as np
 
 from td3.agent.config import parse_overrides, preset
 from td3.errors import ConfigError, RunDirError
+from td3.store import rundir
 
 SWEEP_FORMAT = "td3-sweep/1"
 SPEC_FILE = "sweep.json"
@@ -198,9 +199,9 @@ def from_json(overrides: Mapping[str, Any]) -> dict[str, Any]:
 def read_status(run_dir: Path) -> dict[str, Any]:
     """A run's status.json as a dict; {} where it is missing, unreadable or not an object."""
     try:
-        record = json.loads((run_dir / "status.json").read_text())
+        record = json.loads(rundir.read_small(run_dir / "status.json", rundir.CONFIG_MAX))
         return record if isinstance(record, dict) else {}
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError, RunDirError):
         return {}
 
 

@@ -118,7 +118,7 @@ def summarize(out: str | Path) -> Summary:
             run_dir = out / t["dir"]
             status = read_status(run_dir)
             outcome = outcomes.get(t["dir"], {})
-            if status.get("status") == "complete" and int(status.get("step", -1)) == steps:
+            if status.get("status") == "complete" and status.get("step") == steps:
                 run = read_run(run_dir)
                 done.append(run)
                 walls.append(_last_wall(run_dir))
@@ -160,9 +160,10 @@ def summarize(out: str | Path) -> Summary:
 
 
 def _last_wall(run_dir: Path) -> float:
-    with open(run_dir / "eval.csv", newline="") as f:
-        rows = list(csv.DictReader(f))
+    from td3.use.plot import read_csv_rows
+
+    rows = read_csv_rows(run_dir / "eval.csv") or []
     try:
         return float(rows[-1]["wall_s"])
-    except (IndexError, KeyError, ValueError):
+    except (IndexError, KeyError, ValueError, TypeError):
         return math.nan

@@ -1,16 +1,21 @@
 """A trained policy for places without JAX: ``td3.export(DIR, path)`` writes ONNX or a pickle-free npz.
 
-Both hold the deterministic actor pi_phi(s) of the run's latest checkpoint, observation in, action out
-in the env's own units: the hidden layers (x @ W + b, ReLU), the tanh output layer, then the affine map
-from [-1, 1] to the action bounds as ``a * scale + offset`` with scale = (high - low) / 2 and
-offset = (high + low) / 2 (for the MuJoCo tasks' [-1, 1] bounds: scale 1, offset 0, an exact identity).
-Everything is float32 with a dynamic batch dimension.
+Both hold the deterministic policy of the run's latest checkpoint, observation in, action out in the
+env's own units. For TD3, the actor pi_phi(s): the hidden layers (x @ W + b, ReLU), the tanh output
+layer. For TD7, the checkpoint policy (the current one where policy_checkpoints is off) with the state
+encoder f(s) it reads: z_s = AvgL1Norm(f(s)) (ELU layers), the actor's AvgL1Norm-ed first layer joined
+with z_s, ReLU layers, tanh. Then, for both, the affine map from [-1, 1] to the action bounds as
+``a * scale + offset`` with scale = (high - low) / 2 and offset = (high + low) / 2 (for the MuJoCo
+tasks' [-1, 1] bounds: scale 1, offset 0, an exact identity). Everything is float32 with a dynamic batch
+dimension.
 
-- ONNX (``format="onnx"``): a graph of Gemm, Relu, Tanh, Clip, Mul and Add at opset 17, built with the
-  ``onnx`` package's own helpers (no exporter: the actor is four ops a layer, and jax2onnx would add
-  28 packages and downgrade orbax-checkpoint). Run it with onnxruntime, in C++, C#, Java or a browser.
-- npz (``format="npz"``): ``kernel_<i>``, ``bias_<i>``, ``scale``, ``offset`` and ``metadata`` (JSON),
-  loadable with ``allow_pickle=False``; ``numpy_policy(path)`` runs it with numpy alone.
+- ONNX (``format="onnx"``): a graph of Gemm, Relu, Tanh, Clip, Mul and Add at opset 17 (TD7 adds Elu,
+  Abs, ReduceMean, Max, Div and Concat), built with the ``onnx`` package's own helpers (no exporter: the
+  policy is a few ops a layer, and jax2onnx would add 28 packages and downgrade orbax-checkpoint). Run
+  it with onnxruntime, in C++, C#, Java or a browser.
+- npz (``format="npz"``): ``kernel_<i>``, ``bias_<i>`` (TD7 also ``encoder_kernel_<i>``,
+  ``encoder_bias_<i>``), ``scale``, ``offset`` and ``metadata`` (JSON, whose ``architecture`` is "mlp"
+  or "td7"), loadable with ``allow_pickle=False``; ``numpy_policy(path)`` runs it with numpy alone.
 
 Both carry the same metadata: env id, obs/act sizes and bounds, td3 version, the run's config digest
 (sha256 of config.json's ``config``), the checkpoint step, and the run's matmul dtype. A run trained
@@ -86,34 +91,52 @@ def infer_format(path: str | Path, format: str | None) -> str:
     return format
 
 
-def actor_layers(run_dir: str | Path) -> tuple[list[tuple[np.ndarray, np.ndarray]], dict[str, Any]]:
-    """The actor's (kernel, bias) per layer, float32 on the host, and the metadata of an export."""
+def _finite(name: str, array: np.ndarray, run_dir: str | Path) -> np.ndarray:
+    if not np.all(np.isfinite(array)):
+        raise CheckpointError(
+            f"the policy in {Path(run_dir) / 'checkpoints'} holds NaN or inf weights ({name}); "
+            "export an earlier run or retrain"
+        )
+    return array
+
+
+def policy_arrays(run_dir: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """The deployed policy's weights as float32 host arrays, and the metadata of an export.
+
+    The actor's layers are ``kernel_<i>`` and ``bias_<i>``; a td7 run's policy (its checkpoint policy, or
+    the current one where policy_checkpoints is off) adds the state encoder f(s) it reads as
+    ``encoder_kernel_<i>`` and ``encoder_bias_<i>`` (three layers; none where sale is off). The metadata's
+    ``architecture`` says how they compose: "mlp" (TD3) or "td7".
+    """
     import jax
 
     from td3.use.policy import load
 
     loaded = load(run_dir)  # checks config.json and the checkpoint; raises RunDirError/CheckpointError
-    if loaded.config.algorithm != "td3":
-        raise ExportError(
-            f"{run_dir} is a {loaded.config.algorithm} run; td3 export writes TD3's actor only so far "
-            "(use td3.load(DIR).policy from Python, or td3 eval and td3 video)"
-        )
-    params = jax.device_get(loaded.policy.actor)["params"]["MLP_0"]
-    layers = []
-    for i in range(len(params)):
-        kernel = np.asarray(params[f"Linear_{i}"]["kernel"], np.float32)
-        bias = np.asarray(params[f"Linear_{i}"]["bias"], np.float32)
-        if not (np.all(np.isfinite(kernel)) and np.all(np.isfinite(bias))):
-            raise CheckpointError(
-                f"the actor in {Path(run_dir) / 'checkpoints'} holds NaN or inf weights; "
-                "export an earlier run or retrain"
-            )
-        layers.append((kernel, bias))
+    config = loaded.config
+    params = jax.device_get(loaded.policy.actor)
+    arrays: dict[str, np.ndarray] = {}
+    if config.algorithm == "td7":
+        actor = params["actor"]["params"]
+        encoder = [params["encoder"]["params"][f"zs{i + 1}"] for i in range(3)] if config.sale else []
+        for i, layer in enumerate(encoder):
+            for part in ("kernel", "bias"):
+                name = f"encoder_{part}_{i}"
+                arrays[name] = _finite(name, np.asarray(layer[part], np.float32), run_dir)
+    else:
+        actor = params["params"]["MLP_0"]
+    for i in range(len(actor)):
+        for part in ("kernel", "bias"):
+            name = f"{part}_{i}"
+            arrays[name] = _finite(name, np.asarray(actor[f"Linear_{i}"][part], np.float32), run_dir)
+    n_layers = len(actor)
     record, spaces = loaded.record, loaded.record["spaces"]
     low = np.asarray(spaces["action_low"], np.float64)
     high = np.asarray(spaces["action_high"], np.float64)
     meta = {
         "format": POLICY_FORMAT,
+        "architecture": "td7" if config.algorithm == "td7" else "mlp",
+        "algorithm": config.algorithm,
         "env_id": record.get("env_id"),
         "env_name": record.get("env_name"),
         "obs_dim": int(spaces["obs_dim"]),
@@ -121,16 +144,19 @@ def actor_layers(run_dir: str | Path) -> tuple[list[tuple[np.ndarray, np.ndarray
         "observation_space": spaces.get("observation_space"),
         "action_low": low.tolist(),
         "action_high": high.tolist(),
-        "hidden_sizes": [int(k.shape[1]) for k, _ in layers[:-1]],
+        "hidden_sizes": [int(arrays[f"kernel_{i}"].shape[1]) for i in range(n_layers - 1)],
         "step": loaded.step,
         "seed": record.get("seed"),
         "td3_version": _td3_version(),
         "config_sha256": config_digest(record["config"]),
-        "trained_matmul_dtype": loaded.config.matmul_dtype,
+        "trained_matmul_dtype": config.matmul_dtype,
         "compute_dtype": "float32",
         "input": "obs: float32 [batch, obs_dim]",
         "output": "action: float32 [batch, act_dim], in the env's action bounds",
     }
+    if config.algorithm == "td7":
+        meta["policy"] = "checkpoint" if config.policy_checkpoints else "current"
+        meta["encoder_sizes"] = [int(arrays[f"encoder_kernel_{i}"].shape[1]) for i in range(len(encoder))]
     norm = loaded.policy.obs_norm
     if norm is not None:  # normalize_obs: the policy standardizes raw observations first
         from td3.agent.normalize import STD_EPS
@@ -139,7 +165,18 @@ def actor_layers(run_dir: str | Path) -> tuple[list[tuple[np.ndarray, np.ndarray
         std = (np.sqrt(np.asarray(norm.var, np.float32)) + np.float32(STD_EPS)).astype(np.float32)
         meta["obs_mean"], meta["obs_std"] = mean.tolist(), std.tolist()
         meta["input"] = "obs: float32 [batch, obs_dim], raw: standardized inside, (obs - obs_mean) / obs_std"
-    return layers, meta
+    return arrays, meta
+
+
+def actor_layers(run_dir: str | Path) -> tuple[list[tuple[np.ndarray, np.ndarray]], dict[str, Any]]:
+    """The actor's own (kernel, bias) per layer, float32 on the host, and the metadata of an export."""
+    arrays, meta = policy_arrays(run_dir)
+    return _layers(arrays, ""), meta
+
+
+def _layers(arrays: dict[str, np.ndarray], prefix: str) -> list[tuple[np.ndarray, np.ndarray]]:
+    n = sum(1 for k in arrays if k.startswith(f"{prefix}kernel_"))
+    return [(arrays[f"{prefix}kernel_{i}"], arrays[f"{prefix}bias_{i}"]) for i in range(n)]
 
 
 def obs_standardizer(meta: dict[str, Any]) -> tuple[np.ndarray, np.ndarray] | None:
@@ -155,14 +192,23 @@ def affine(meta: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
     return ((high - low) / 2).astype(np.float32), ((high + low) / 2).astype(np.float32)
 
 
-def onnx_model(layers: list[tuple[np.ndarray, np.ndarray]], meta: dict[str, Any]) -> Any:
-    """The actor as an ``onnx.ModelProto``: Gemm+Relu per hidden layer, Gemm, Tanh, Clip, Mul, Add."""
+AVG_L1_EPS = 1e-8  # td3.agent.sale.avg_l1_norm's floor of the mean |x|
+
+
+def onnx_model(arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> Any:
+    """The policy as an ``onnx.ModelProto``.
+
+    TD3 ("mlp"): Gemm+Relu per hidden layer, Gemm, Tanh. TD7 ("td7"): the encoder's f(s) (Gemm+Elu twice,
+    Gemm, AvgL1Norm), the actor's first Gemm and AvgL1Norm, Concat with z_s, Gemm+Relu twice, Gemm, Tanh;
+    AvgL1Norm(x) is Div(x, Max(ReduceMean(Abs(x)), 1e-8)). Both end in Clip, Mul and Add to the bounds.
+    """
     onnx = _require_onnx()
     from onnx import TensorProto, helper, numpy_helper
 
     scale, offset = affine(meta)
     inits = [numpy_helper.from_array(scale, "scale"), numpy_helper.from_array(offset, "offset")]
-    nodes, x = [], "obs"
+    nodes: list[Any] = []
+    x = "obs"
     standardizer = obs_standardizer(meta)
     if standardizer is not None:
         inits += [numpy_helper.from_array(standardizer[0], "obs_mean")]
@@ -170,24 +216,85 @@ def onnx_model(layers: list[tuple[np.ndarray, np.ndarray]], meta: dict[str, Any]
         nodes.append(helper.make_node("Sub", ["obs", "obs_mean"], ["centred"], name="centre"))
         nodes.append(helper.make_node("Div", ["centred", "obs_std"], ["standardized"], name="standardize"))
         x = "standardized"
-    for i, (kernel, bias) in enumerate(layers):
-        inits += [numpy_helper.from_array(kernel, f"kernel_{i}"), numpy_helper.from_array(bias, f"bias_{i}")]
-        nodes.append(helper.make_node("Gemm", [x, f"kernel_{i}", f"bias_{i}"], [f"z_{i}"], name=f"dense_{i}"))
-        x = f"z_{i}"
-        if i < len(layers) - 1:
-            nodes.append(helper.make_node("Relu", [x], [f"h_{i}"], name=f"relu_{i}"))
-            x = f"h_{i}"
+
+    def dense(prefix: str, i: int, source: str) -> str:
+        kernel, bias = arrays[f"{prefix}kernel_{i}"], arrays[f"{prefix}bias_{i}"]
+        inits.extend([numpy_helper.from_array(kernel, f"{prefix}kernel_{i}")])
+        inits.extend([numpy_helper.from_array(bias, f"{prefix}bias_{i}")])
+        out = f"{prefix}z_{i}"
+        nodes.append(
+            helper.make_node("Gemm", [source, f"{prefix}kernel_{i}", f"{prefix}bias_{i}"], [out], name=out)
+        )
+        return out
+
+    def act(op: str, source: str, out: str) -> str:
+        nodes.append(helper.make_node(op, [source], [out], name=out))
+        return out
+
+    def avg_l1_norm(source: str) -> str:
+        nodes.extend(
+            [
+                helper.make_node("Abs", [source], [f"{source}_abs"], name=f"{source}_abs"),
+                helper.make_node(
+                    "ReduceMean",
+                    [f"{source}_abs"],
+                    [f"{source}_mean"],
+                    axes=[-1],
+                    keepdims=1,
+                    name=f"{source}_mean",
+                ),
+                helper.make_node(
+                    "Max", [f"{source}_mean", "avg_l1_eps"], [f"{source}_floor"], name=f"{source}_floor"
+                ),
+                helper.make_node(
+                    "Div", [source, f"{source}_floor"], [f"{source}_norm"], name=f"{source}_norm"
+                ),
+            ]
+        )
+        return f"{source}_norm"
+
+    n_actor = len(_layers(arrays, ""))
+    if meta.get("architecture", "mlp") == "td7":
+        inits.append(numpy_helper.from_array(np.float32(AVG_L1_EPS), "avg_l1_eps"))
+        h = avg_l1_norm(dense("", 0, x))
+        n_encoder = len(_layers(arrays, "encoder_"))
+        if n_encoder:
+            z = x
+            for i in range(n_encoder):
+                z = dense("encoder_", i, z)
+                if i < n_encoder - 1:
+                    z = act("Elu", z, f"encoder_h_{i}")
+            zs = avg_l1_norm(z)
+            nodes.append(helper.make_node("Concat", [h, zs], ["joined"], axis=-1, name="joined"))
+            h = "joined"
+        for i in range(1, n_actor):
+            h = dense("", i, h)
+            if i < n_actor - 1:
+                h = act("Relu", h, f"h_{i}")
+    else:
+        h = x
+        for i in range(n_actor):
+            h = dense("", i, h)
+            if i < n_actor - 1:
+                h = act("Relu", h, f"h_{i}")
     inits += [numpy_helper.from_array(np.float32(v), k) for k, v in (("minus_one", -1.0), ("one", 1.0))]
     nodes += [
-        helper.make_node("Tanh", [x], ["tanh"], name="tanh"),  # pi_phi(s)
+        helper.make_node("Tanh", [h], ["tanh"], name="tanh"),  # pi(s)
         # onnxruntime's tanh approximation can return 1.0000002 (JAX's never exceeds 1): clip to [-1, 1].
         helper.make_node("Clip", ["tanh", "minus_one", "one"], ["normalized"], name="clip"),
         helper.make_node("Mul", ["normalized", "scale"], ["scaled"], name="scale"),
         helper.make_node("Add", ["scaled", "offset"], ["action"], name="offset"),
     ]
+    what = (
+        "TD7 checkpoint policy (actor and state encoder)"
+        if meta.get("algorithm") == "td7"
+        else ("TD3 deterministic actor")
+    )
+    if meta.get("policy") == "current":
+        what = "TD7 policy (actor and state encoder)"
     graph = helper.make_graph(
         nodes,
-        "td3_actor",
+        f"{meta.get('algorithm', 'td3')}_actor",
         [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["batch", meta["obs_dim"]])],
         [helper.make_tensor_value_info("action", TensorProto.FLOAT, ["batch", meta["act_dim"]])],
         initializer=inits,
@@ -197,7 +304,7 @@ def onnx_model(layers: list[tuple[np.ndarray, np.ndarray]], meta: dict[str, Any]
         opset_imports=[helper.make_opsetid("", OPSET)],
         producer_name="td3",
         producer_version=meta["td3_version"],
-        doc_string=f"TD3 deterministic actor for {meta['env_name']} (step {meta['step']}); {meta['output']}",
+        doc_string=f"{what} for {meta['env_name']} (step {meta['step']}); {meta['output']}",
     )
     model.ir_version = IR_VERSION
     helper.set_model_props(model, _flat_metadata(meta))
@@ -262,7 +369,7 @@ def export(
         raise ExportError(f"{path} already exists; pass --force (td3.export: force=True) to overwrite it")
     if fmt == "onnx":
         _require_onnx()  # before the checkpoint is read, so a missing extra fails at once
-    layers, meta = actor_layers(run_dir)
+    weights, meta = policy_arrays(run_dir)
     notes = []
     if meta["trained_matmul_dtype"] != "float32":
         dtype = meta["trained_matmul_dtype"]
@@ -271,16 +378,14 @@ def export(
             f"float32, so its actions differ from td3.load's {dtype} policy by {dtype} rounding"
         )
     if fmt == "onnx":
-        _write_atomic(path, data=onnx_model(layers, meta).SerializeToString())
+        _write_atomic(path, data=onnx_model(weights, meta).SerializeToString())
     else:
         scale, offset = affine(meta)
         arrays = {"scale": scale, "offset": offset, "metadata": np.array(json.dumps(meta))}
         standardizer = obs_standardizer(meta)
         if standardizer is not None:
             arrays["obs_mean"], arrays["obs_std"] = standardizer
-        for i, (kernel, bias) in enumerate(layers):
-            arrays[f"kernel_{i}"], arrays[f"bias_{i}"] = kernel, bias
-        _write_atomic(path, arrays=arrays)
+        _write_atomic(path, arrays={**arrays, **weights})
     return Exported(path, fmt, meta, notes)
 
 
@@ -295,27 +400,44 @@ class NumpyPolicy:
             self.metadata: dict[str, Any] = json.loads(str(arrays.pop("metadata")))
             self.scale, self.offset = arrays.pop("scale"), arrays.pop("offset")
             self._mean, self._std = arrays.pop("obs_mean", None), arrays.pop("obs_std", None)
-            n = len(arrays) // 2
-            layers = {
-                f"Linear_{i}": {"kernel": arrays[f"kernel_{i}"], "bias": arrays[f"bias_{i}"]}
-                for i in range(n)
-            }
+            actor, encoder = _layers(arrays, ""), _layers(arrays, "encoder_")
         except FileNotFoundError:
             raise ExportError(f"{path} does not exist") from None
-        except (OSError, ValueError, KeyError, EOFError) as err:
+        except (OSError, ValueError, KeyError, EOFError, TypeError, AttributeError) as err:
             raise ExportError(f"{path} is not a td3 npz policy ({type(err).__name__})") from None
-        if self.metadata.get("format") != POLICY_FORMAT or n == 0 or len(arrays) != 2 * n:
+        self.architecture = self.metadata.get("architecture", "mlp")  # files before TD7 have no such key
+        shapes = {"mlp": (0, 2), "td7": (3, 4)}.get(self.architecture)
+        well_formed = (
+            self.metadata.get("format") == POLICY_FORMAT
+            and shapes is not None
+            and len(encoder) in (0, shapes[0])
+            and (len(actor) >= shapes[1] if self.architecture == "mlp" else len(actor) == shapes[1])
+            and len(arrays) == 2 * (len(actor) + len(encoder))
+        )
+        if not well_formed:
             raise ExportError(f"{path} is not a td3 npz policy (format {POLICY_FORMAT} expected)")
-        self._actor = {"params": {"MLP_0": layers}}
+        linear = {f"Linear_{i}": {"kernel": k, "bias": b} for i, (k, b) in enumerate(actor)}
+        if self.architecture == "td7":
+            zs = {f"zs{i + 1}": {"kernel": k, "bias": b} for i, (k, b) in enumerate(encoder)}
+            self._params: dict[str, Any] = {
+                "actor": {"params": linear},
+                "encoder": {"params": zs} if zs else None,
+            }
+        else:
+            self._params = {"params": {"MLP_0": linear}}
 
     def normalized(self, obs: np.ndarray) -> np.ndarray:
         """The action in [-1, 1] (the tanh output)."""
-        from td3.agent.networks import act_on_host
-
         obs = np.asarray(obs, np.float32)
         if self._mean is not None:
             obs = (obs - self._mean) / self._std
-        return act_on_host(self._actor, obs)
+        if self.architecture == "td7":
+            from td3.agent.td7 import act_on_host as td7_act_on_host
+
+            return td7_act_on_host(self._params, obs)
+        from td3.agent.networks import act_on_host
+
+        return act_on_host(self._params, obs)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         return self.normalized(obs) * self.scale + self.offset

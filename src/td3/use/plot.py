@@ -97,6 +97,31 @@ def find_runs(path: str | Path) -> list[Path]:
     return found
 
 
+def _step(text: str) -> int:
+    """An env step of a CSV row: an integer in [0, 2**63); ValueError otherwise."""
+    step = int(text)
+    if not 0 <= step < 2**63:
+        raise ValueError(text)
+    return step
+
+
+def read_csv_rows(file: Path) -> list[dict[str, str]] | None:
+    """eval.csv's rows as dicts; None when it has no header with step and return_mean. RunDirError (one line)
+    for a file that is not CSV text: not UTF-8, a NUL byte, a field longer than csv allows."""
+    try:
+        with open(file, newline="", encoding="utf-8") as f:
+            reader = csv.DictReader(f)
+            if reader.fieldnames is None or not {"step", "return_mean"} <= set(reader.fieldnames):
+                return None
+            return list(reader)
+    except (UnicodeDecodeError, csv.Error) as err:
+        raise RunDirError(
+            f"{file} is not a CSV file td3 writes ({type(err).__name__}: {str(err)[:80]})"
+        ) from None
+    except OSError as err:
+        raise RunDirError(f"{file} cannot be read ({err.strerror or err})") from None
+
+
 def read_run(path: str | Path) -> Run:
     """config.json and eval.csv of a run directory; RunDirError (one line) when either is unusable."""
     path = Path(path)
@@ -104,33 +129,36 @@ def read_run(path: str | Path) -> Run:
     missing = [k for k in ("env_name", "preset", "seed") if k not in record]
     if missing:
         raise RunDirError(f"{path / 'config.json'} lacks {', '.join(missing)}; it is not a td3 run config")
+    seed = record["seed"]
+    if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed < 2**63:
+        raise RunDirError(
+            f"{path / 'config.json'} has seed {str(seed)[:40]!r}, not a seed; it is not a td3 run config"
+        )
     file = path / "eval.csv"
     if not file.is_file():
         raise RunDirError(f"{path} has no eval.csv; the run has not been evaluated yet (or is not a td3 run)")
-    with open(file, newline="") as f:
-        reader = csv.DictReader(f)
-        if reader.fieldnames is None or not {"step", "return_mean"} <= set(reader.fieldnames):
-            raise RunDirError(f"{file} is empty or lacks the step and return_mean columns")
-        rows = list(reader)
+    rows = read_csv_rows(file)
+    if rows is None:
+        raise RunDirError(f"{file} is empty or lacks the step and return_mean columns")
     if not rows:
         raise RunDirError(f"{file} holds no evaluations yet; plot the run after its first evaluation")
     steps, returns, episodes, walls = [], [], set(), []
     for i, row in enumerate(rows, start=2):
         try:
-            steps.append(int(row["step"]))
+            steps.append(_step(row["step"]))
             returns.append(float(row["return_mean"]))
             if row.get("episodes"):
                 episodes.add(int(row["episodes"]))
             walls.append(float(row["wall_s"]) if row.get("wall_s") else math.nan)
         except (TypeError, ValueError):
-            raise RunDirError(f"{file} line {i} is not a valid evaluation row: {row}") from None
+            raise RunDirError(f"{file} line {i} is not a valid evaluation row: {str(row)[:200]}") from None
     order = np.argsort(steps, kind="stable")
     wall_s = np.asarray(walls, np.float64)[order]
     return Run(
         path=path,
         env_name=str(record["env_name"]),
         preset=str(record["preset"]),
-        seed=int(record["seed"]),
+        seed=seed,
         steps=np.asarray(steps, np.int64)[order],
         returns=np.asarray(returns, np.float64)[order],
         episodes=episodes,

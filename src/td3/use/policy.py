@@ -16,7 +16,7 @@ from td3.agent.learners import Learner, learner
 from td3.agent.normalize import ObsNorm
 from td3.agent.update import TrainState
 from td3.errors import CheckpointError
-from td3.store import checkpoint, rundir
+from td3.store import checkpoint, expect
 
 _act = jax.jit(lambda agent, params, obs_norm, obs: agent.policy(params, obs_norm, obs), static_argnums=0)
 
@@ -64,7 +64,7 @@ def train_state_from(agent: Learner, groups: dict[str, dict[str, np.ndarray]], r
     """The TrainState stored in a checkpoint's ``state`` group, checked against ``agent``'s networks."""
     if "state" not in groups:
         raise CheckpointError(f"checkpoint in {run_dir} holds no network state")
-    template = agent.init(jax.random.PRNGKey(0))
+    template = jax.eval_shape(agent.init, jax.random.PRNGKey(0))  # shapes and dtypes: no network is built
     state = checkpoint.arrays_to_tree(template, groups["state"], "checkpoint state")
     return jax.tree.map(jnp.asarray, state)
 
@@ -72,9 +72,9 @@ def train_state_from(agent: Learner, groups: dict[str, dict[str, np.ndarray]], r
 def load(run_dir: str | Path) -> Loaded:
     """The trained policy of a run directory (from its latest checkpoint), without pickle."""
     run_dir = Path(run_dir)
-    record = rundir.read_config(run_dir)
-    groups, meta = checkpoint.load(run_dir / "checkpoints", only=("state",))  # not the replay buffer
-    config = TD3Config.from_dict(record["config"])
+    expected = expect.of_run(run_dir)  # config.json's settings and spaces, checked; what the state must be
+    groups, meta = checkpoint.load(run_dir / "checkpoints", only=("state",), expect=expected)  # no replay
+    config, record = expected.config, expected.record
     spaces = record["spaces"]
     agent = learner(config, spaces["obs_dim"], spaces["act_dim"])
     state = train_state_from(agent, groups, run_dir)
