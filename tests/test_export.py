@@ -256,7 +256,10 @@ def test_cli_export_writes_and_reports(bf16_run, tmp_path) -> None:
     assert result.exit_code == 0, result.output
     assert "wrote" in result.output and "step 300" in result.output and "float32 weights" in result.output
     assert (tmp_path / "a.onnx").stat().st_size > 1000
-    result = runner.invoke(app, ["export", str(bf16_run), "--format", "npz", "--out", str(tmp_path / "b")])
+    assert f"wrote {tmp_path / 'README.md'} (a Hugging Face model card)" in result.output
+    # a second export into the same folder keeps the first one's model card (tests/test_card.py)
+    args = ["export", str(bf16_run), "--format", "npz", "--out", str(tmp_path / "b"), "--no-card"]
+    result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output
     assert isinstance(numpy_policy(tmp_path / "b"), NumpyPolicy)
 

@@ -444,7 +444,7 @@ def test_asha_stops_the_trailing_trial_and_the_summary_says_so(ray_tmp: str, tmp
     driver = td3_sweep(args, env)
     # While it runs: a local sweep's Ray (driver, GCS, raylet, workers, agents) listens on loopback only.
     addresses: set[str] = set()
-    deadline = time.time() + 300
+    deadline = time.time() + 900  # a guard against a hang: about 60 s on a quiet 2-core machine
     while driver.poll() is None and time.time() < deadline and shutil.which("ss"):
         with contextlib.suppress(subprocess.CalledProcessError):
             addresses |= listening(set(ray_pids(ray_tmp)) | descendants(driver.pid))

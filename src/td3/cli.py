@@ -1,4 +1,4 @@
-"""The ``td3`` command: train, sweep, eval, video, plot, export."""
+"""The ``td3`` command: train, sweep, eval, video, plot, compare, export."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import os
 import sys
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, NoReturn
 
 import typer
 
@@ -39,6 +39,43 @@ app = typer.Typer(
     rich_markup_mode=None,
     help="TD3 (Fujimoto et al. 2018) for Gymnasium continuous-control tasks.",
 )
+
+
+def version_line() -> str:
+    """td3's version and those of the JAX, Gymnasium and MuJoCo it finds (from metadata: no import)."""
+    from importlib import metadata
+
+    from td3.version import __version__
+
+    def installed(pkg: str) -> str:
+        try:
+            return metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            return "not installed"
+
+    engines = ", ".join(f"{pkg} {installed(pkg)}" for pkg in ("jax", "gymnasium", "mujoco"))
+    return f"td3 {__version__} ({engines})"
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        typer.echo(version_line())
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Annotated[
+        bool,
+        typer.Option(
+            "--version",
+            callback=_print_version,
+            is_eager=True,
+            help="print td3's version and those of JAX, Gymnasium and MuJoCo, then exit",
+        ),
+    ] = False,
+) -> None:
+    """TD3 (Fujimoto et al. 2018) for Gymnasium continuous-control tasks."""
 
 
 @contextlib.contextmanager
@@ -213,7 +250,7 @@ def _train_seeds(
     return run_parallel(job_list, max_procs=jobs, show=not quiet)
 
 
-def _usage_error(message: str) -> None:
+def _usage_error(message: str) -> NoReturn:
     from td3.errors import ConfigError
 
     raise ConfigError(message)
@@ -289,6 +326,7 @@ def sweep(
                 result = summarize(summary)
                 typer.echo(result.table())
             else:
+                assert resume is not None  # the branch's condition, summary being None
                 result = resume_sweep(resume, address=address, cpus=cpus, quiet=quiet)
         else:
             if not env_ids:
@@ -392,6 +430,82 @@ def plot(
     typer.echo(f"wrote {path}")
 
 
+@app.command()
+def compare(
+    groups: Annotated[
+        list[str],
+        typer.Argument(
+            help="the groups, each [NAME=]DIR[,DIR...]: a sweep's folder, a folder of run directories, "
+            "or run directories joined by commas (e.g. float32=runs/a,runs/b); NAME labels the group "
+            "[default: the text given]",
+            show_default=False,
+        ),
+    ],
+    out: Annotated[
+        Path | None,
+        typer.Option(help="also draw the comparison into this PNG: the metrics' intervals, the profile"),
+    ] = None,
+    ref: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="a task's reference, TASK=SCORE or TASK=LOW:SCORE (repeatable; TASK may drop its "
+            "version, Ant for Ant-v5): normalized = (return - LOW) / (SCORE - LOW), LOW 0 if not given",
+            show_default=False,
+        ),
+    ] = None,
+    step: Annotated[
+        int | None,
+        typer.Option(
+            help="score every run at this env step [default: per task, the last step all its runs evaluated]"
+        ),
+    ] = None,
+    last: Annotated[
+        int, typer.Option(help="a run's score: the mean of its last N evaluations up to the step")
+    ] = 1,
+    reps: Annotated[
+        int, typer.Option(help="bootstrap resamples (rliable advises 2000 or more; at least 100)")
+    ] = 2000,
+    seed: Annotated[
+        int, typer.Option(help="seed of the bootstrap: the same seed gives the same intervals")
+    ] = 0,
+) -> None:
+    """Compare groups of runs over tasks with rliable (Agarwal et al., NeurIPS 2021).
+
+    \b
+    For example, float32 against bfloat16, each a folder of runs over the same tasks:
+      td3 compare float32=runs/f32 bfloat16=runs/bf16 --out compare.png
+
+    Every group must hold the same tasks (envs), at least 2 runs of each task and the same number of
+    runs of every task, each seed once, one setting (preset and --set changes) per task. A run's score
+    is its last evaluation return (--last N: the mean of its last N) at or before the task's step,
+    normalized per task against a reference: Table 1 of the TD3 paper (Fujimoto et al. 2018: Ant 4372,
+    HalfCheetah 9637, Hopper 3564, Walker2d 4683, InvertedPendulum 1000, InvertedDoublePendulum 9337)
+    where no --ref is given, so 1 means as good as the paper's TD3 after 1M steps.
+
+    Printed: per task and group, the seeds, the step, the mean return and normalized score, and the
+    paper's statistic (max over evaluations of the mean over seeds); per group, rliable's aggregate
+    normalized scores with 95% stratified bootstrap intervals:
+
+    \b
+      IQM             the mean of the middle 50% of all runs' scores
+      mean, median    of the per-task mean scores
+      optimality gap  how far scores fall below 1 on average (lower is better)
+
+    and for each pair of groups the probability of improvement P(X > Y): the chance that a run of X
+    beats a run of Y on a task, averaged over tasks (0.5: neither is better). The PNG shows the
+    intervals and the performance profile (the fraction of runs scoring above each tau). With few
+    runs (3 seeds of 1-4 tasks) the intervals are wide. Needs pip install -e ".[compare]".
+    """
+    from td3.use.compare import compare as run_compare
+    from td3.use.compare import plot_comparison
+
+    with _user_errors():
+        result = run_compare(groups, refs=ref or [], step=step, last=last, reps=reps, seed=seed)
+        typer.echo(result.table())
+        if out is not None:
+            typer.echo(f"wrote {plot_comparison(result, out)}")
+
+
 @app.command("export")
 def export_(
     run_dir: Annotated[Path, typer.Argument(help="a run directory written by td3 train")],
@@ -402,25 +516,41 @@ def export_(
         str | None,
         typer.Option("--format", help="onnx or npz [default: npz for an --out ending in .npz, else onnx]"),
     ] = None,
-    force: Annotated[bool, typer.Option("--force", help="overwrite an existing --out")] = False,
+    force: Annotated[
+        bool,
+        typer.Option("--force", help="overwrite an existing --out (and README.md, curve.png, video.mp4)"),
+    ] = False,
+    card: Annotated[
+        bool,
+        typer.Option(help="also write README.md beside --out: a Hugging Face model card (see below)"),
+    ] = True,
 ) -> None:
     """Export the deterministic policy for use without JAX: ONNX (onnxruntime, C++, browsers) or npz.
 
     Observation in, action out in the env's own units, float32, any batch size; the file carries the
     env id, spaces, checkpoint step and config digest. A td7 run exports its checkpoint policy with the
     state encoder it reads. ONNX needs pip install -e ".[export]".
+
+    Beside the file, README.md: a Hugging Face model card (its YAML metadata: library td3, tags, the
+    evaluation return +/- std of eval.csv's last row and its step, the settings; its text: the command
+    that trains the same settings, how to run the policy, the run's curve.png and video.mp4, copied
+    beside it), so the folder can be uploaded to the Hub as it is, e.g. td3 export DIR --out
+    hub/policy.onnx. An existing README.md there is kept (no card then; a note says so) unless --force.
     """
     from td3.use.export import export, infer_format
 
     with _user_errors():
         fmt = infer_format(out if out is not None else "", format_)
-        result = export(run_dir, out if out is not None else run_dir / f"policy.{fmt}", fmt, force=force)
+        path = out if out is not None else run_dir / f"policy.{fmt}"
+        result = export(run_dir, path, fmt, force=force, card=card)
     meta = result.metadata
     size = result.path.stat().st_size
     typer.echo(
         f"wrote {result.path} ({result.format}, {size / 1024:.0f} KiB): {meta['env_name']} at step "
         f"{meta['step']}, obs {meta['obs_dim']} -> action {meta['act_dim']}"
     )
+    if result.card is not None:
+        typer.echo(f"wrote {result.card} (a Hugging Face model card)")
     for note in result.notes:
         typer.echo(f"td3: note: {note}", err=True)
 

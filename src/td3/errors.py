@@ -38,6 +38,10 @@ class ExportError(TD3Error, ValueError):
     """A policy that cannot be exported as asked (existing output, unknown format, missing extra)."""
 
 
+class CompareError(TD3Error, ValueError):
+    """Groups of runs that cannot be compared as asked (no common tasks, no reference, too few runs)."""
+
+
 class WriteError(TD3Error, OSError):
     """A file td3 could not write: no space left, a read-only or vanished directory, a quota."""
 

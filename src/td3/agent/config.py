@@ -155,6 +155,7 @@ class TD3Config:
         return self.replace(matmul_dtype=auto_matmul_dtype())
 
     def to_dict(self) -> dict[str, Any]:
+        """The fields as JSON-ready values (layer sizes as lists), as config.json records them."""
         out = dataclasses.asdict(self)
         for name in ("hidden_sizes", *_MAY_BE_EMPTY):
             out[name] = list(getattr(self, name))
@@ -162,6 +163,7 @@ class TD3Config:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TD3Config:
+        """The config ``to_dict`` gave (config.json's), validated; ConfigError names any unknown field."""
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - names)
         if unknown:
@@ -411,6 +413,7 @@ _PRESETS: dict[str, dict[str, Any]] = {
 }
 
 PRESETS: tuple[str, ...] = tuple(_PRESETS)
+"""The names ``preset`` (and ``td3 train --preset``) takes."""
 
 
 def preset(name: str, env_id: str | None = None, **overrides: Any) -> TD3Config:

@@ -93,7 +93,7 @@ def _low_precision_bwd(res: tuple[jax.Array, jax.Array], g: jax.Array) -> tuple[
 _low_precision_matmul.defvjp(_low_precision_fwd, _low_precision_bwd)
 
 
-def _uniform(bound: float):
+def _uniform(bound: float | jax.Array):
     def init(key: jax.Array, shape: tuple[int, ...], dtype=jnp.float32) -> jax.Array:
         return jax.random.uniform(key, shape, dtype, -bound, bound)
 
@@ -160,7 +160,8 @@ def ensemble(module: type[nn.Module], size: int) -> type[nn.Module]:
         module,
         variable_axes={"params": 0},
         split_rngs={"params": True},
-        in_axes=None,
+        # flax leaves in_axes unannotated (typed int by its default 0); None, inputs shared, is valid
+        in_axes=None,  # pyright: ignore[reportArgumentType]
         out_axes=0,
         axis_size=size,
     )

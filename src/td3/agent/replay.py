@@ -11,6 +11,9 @@ would return. ``arrays()`` / ``from_arrays`` give and take plain numpy arrays (n
 
 from __future__ import annotations
 
+from typing import cast
+
+import jax
 import numpy as np
 
 from td3.agent.update import Batch
@@ -104,9 +107,15 @@ class ReplayBuffer:
         ends = nxt < 0  # episode ends: s' is in final_obs (a few rows per batch)
         if ends.any():
             next_obs[ends] = self.final_obs[-1 - nxt[ends]]
-        return Batch(
-            self.obs[self.obs_row[idx]], self.action[idx], self.reward[idx], next_obs, self.terminated[idx]
+        rows = (
+            self.obs[self.obs_row[idx]],
+            self.action[idx],
+            self.reward[idx],
+            next_obs,
+            self.terminated[idx],
         )
+        # numpy arrays: every consumer of a host batch is a jitted function, which takes them as jax.Array
+        return Batch(*cast("tuple[jax.Array, ...]", rows))
 
     @staticmethod
     def layout(

@@ -11,6 +11,8 @@ target copy, td3.agent.td7), so that their inputs change only every ``target_upd
 
 from __future__ import annotations
 
+from typing import cast
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -59,7 +61,8 @@ def encoder_loss(
 ) -> jax.Array:
     """SALE's loss: mean over the batch and the embedding of (g(f(s), a) - f(s'))^2, the target f(s')
     held fixed (no gradient flows into it)."""
-    next_zs = jax.lax.stop_gradient(encoder.apply(params, next_obs, method=Encoder.zs))
-    zs = encoder.apply(params, obs, method=Encoder.zs)
-    pred = encoder.apply(params, zs, action, method=Encoder.zsa)
+    # flax types apply's result Any | (output, state); each of these methods returns one array
+    next_zs = jax.lax.stop_gradient(cast(jax.Array, encoder.apply(params, next_obs, method=Encoder.zs)))
+    zs = cast(jax.Array, encoder.apply(params, obs, method=Encoder.zs))
+    pred = cast(jax.Array, encoder.apply(params, zs, action, method=Encoder.zsa))
     return jnp.mean((pred - next_zs) ** 2)

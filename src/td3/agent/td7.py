@@ -26,7 +26,7 @@ target is unclipped. Departures from the authors' code are listed in docs/td7.md
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import flax.linen as nn
 import jax
@@ -38,6 +38,7 @@ from flax import struct
 from td3.agent import lap
 from td3.agent.config import TD3Config
 from td3.agent.networks import Linear, ensemble
+from td3.agent.normalize import ObsNorm
 from td3.agent.sale import Encoder, avg_l1_norm, encoder_loss
 from td3.agent.update import Batch
 
@@ -98,6 +99,7 @@ class TD7Critic(nn.Module):
     def __call__(self, obs: jax.Array, action: jax.Array, zsa: jax.Array | None, zs: jax.Array | None):
         x = avg_l1_norm(Linear(self.hidden, self.matmul_dtype)(jnp.concatenate([obs, action], -1)))
         if zs is not None:
+            assert zsa is not None  # z_sa comes with z_s: both are SALE's
             x = jnp.concatenate([x, zsa, zs], -1)
         x = nn.elu(Linear(self.hidden, self.matmul_dtype)(x))
         x = nn.elu(Linear(self.hidden, self.matmul_dtype)(x))
@@ -195,18 +197,27 @@ class TD7(struct.PyTreeNode):
     # -- embeddings and the policy -------------------------------------------------------------
 
     def zs(self, encoder: Params, obs: jax.Array) -> jax.Array | None:
-        return self.encoder_net.apply(encoder, obs, method=Encoder.zs) if self.config.sale else None
+        # flax types apply's result Any | (output, state); Encoder.zs returns one array
+        return (
+            cast(jax.Array, self.encoder_net.apply(encoder, obs, method=Encoder.zs))
+            if self.config.sale
+            else None
+        )
 
     def zsa(self, encoder: Params, zs: jax.Array | None, action: jax.Array) -> jax.Array | None:
-        return None if zs is None else self.encoder_net.apply(encoder, zs, action, method=Encoder.zsa)
+        return (
+            None
+            if zs is None
+            else cast(jax.Array, self.encoder_net.apply(encoder, zs, action, method=Encoder.zsa))
+        )
 
     def act(self, params: Params, obs: jax.Array) -> jax.Array:
         """pi(s) in [-1, 1] with ``params`` = {"actor": ..., "encoder": ...} (an actor and the encoder whose
         z_s it reads)."""
-        return self.actor_net.apply(params["actor"], obs, self.zs(params["encoder"], obs))
+        return cast(jax.Array, self.actor_net.apply(params["actor"], obs, self.zs(params["encoder"], obs)))
 
-    def policy(self, params: Params, obs_norm: None, obs: jax.Array) -> jax.Array:
-        """``act`` with TD3.policy's signature (td7 never normalizes observations)."""
+    def policy(self, params: Params, obs_norm: ObsNorm | None, obs: jax.Array) -> jax.Array:
+        """``act`` with TD3.policy's signature (td7 never normalizes observations: obs_norm is None)."""
         return self.act(params, obs)
 
     def exploring(self, state: TD7State) -> Params:
@@ -232,11 +243,12 @@ class TD7(struct.PyTreeNode):
         the target's copy (the fixed target encoder for z_s', z_s'a'); a' with TD3's smoothing noise."""
         c = self.config
         zs = self.zs(state.fixed_encoder_target, batch.next_obs)
-        next_action = self.actor_net.apply(state.actor_target, batch.next_obs, zs)
+        next_action = cast(jax.Array, self.actor_net.apply(state.actor_target, batch.next_obs, zs))
         noise = c.policy_noise * jax.random.normal(noise_key, next_action.shape)
         next_action = jnp.clip(next_action + jnp.clip(noise, -c.noise_clip, c.noise_clip), -1.0, 1.0)
         zsa = self.zsa(state.fixed_encoder_target, zs, next_action)
-        next_q = jnp.min(self.critic_net.apply(state.critic_target, batch.next_obs, next_action, zsa, zs), 0)
+        next_out = self.critic_net.apply(state.critic_target, batch.next_obs, next_action, zsa, zs)
+        next_q = jnp.min(cast(jax.Array, next_out), 0)
         if c.value_clip:
             next_q = jnp.clip(next_q, state.target_min, state.target_max)
         return jax.lax.stop_gradient(batch.reward + c.gamma * (1.0 - batch.terminated) * next_q)
@@ -266,8 +278,9 @@ class TD7(struct.PyTreeNode):
         fixed_zs = self.zs(state.fixed_encoder, batch.obs)
         fixed_zsa = self.zsa(state.fixed_encoder, fixed_zs, batch.action)
 
-        def critic_loss(critic: Params) -> tuple[jax.Array, jax.Array]:
-            q = self.critic_net.apply(critic, batch.obs, batch.action, fixed_zsa, fixed_zs)  # (2, batch)
+        def critic_loss(critic: Params) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
+            out = self.critic_net.apply(critic, batch.obs, batch.action, fixed_zsa, fixed_zs)
+            q = cast(jax.Array, out)  # (2, batch)
             td_abs = jnp.abs(q - y)
             if c.lap:
                 return lap.huber(td_abs, c.lap_min_priority), (q, td_abs)
@@ -275,7 +288,7 @@ class TD7(struct.PyTreeNode):
 
         (loss_q, (q, td_abs)), grads = jax.value_and_grad(critic_loss, has_aux=True)(state.critic)
         updates, critic_opt = tx(c.critic_lr).update(grads, state.critic_opt, state.critic)
-        critic = optax.apply_updates(state.critic, updates)
+        critic: Params = optax.apply_updates(state.critic, updates)  # as flax takes it (optax: ArrayTree)
 
         # 3. LAP's priorities of this batch
         prio = lap.priority(jax.lax.stop_gradient(td_abs), c.lap_alpha, c.lap_min_priority)
@@ -283,9 +296,11 @@ class TD7(struct.PyTreeNode):
         # 4. the actor, every policy_delay-th update
         def delayed(_: None) -> tuple[Params, optax.OptState, jax.Array]:
             def actor_loss(actor: Params) -> jax.Array:
-                pi = self.actor_net.apply(actor, batch.obs, fixed_zs)
+                pi = cast(jax.Array, self.actor_net.apply(actor, batch.obs, fixed_zs))
                 pi_zsa = self.zsa(state.fixed_encoder, fixed_zs, pi)
-                return -jnp.mean(self.critic_net.apply(critic, batch.obs, pi, pi_zsa, fixed_zs))
+                return -jnp.mean(
+                    cast(jax.Array, self.critic_net.apply(critic, batch.obs, pi, pi_zsa, fixed_zs))
+                )
 
             loss_pi, grads = jax.value_and_grad(actor_loss)(state.actor)
             updates, actor_opt = tx(c.actor_lr).update(grads, state.actor_opt, state.actor)

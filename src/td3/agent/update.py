@@ -13,7 +13,7 @@ statistics held in the state (``TrainState.obs_norm``; the loop updates them, th
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, cast
 
 import jax
 import jax.numpy as jnp
@@ -117,7 +117,7 @@ class TD3(struct.PyTreeNode):
 
     def act(self, actor: Params, obs: jax.Array) -> jax.Array:
         """The deterministic policy pi_phi(s), in [-1, 1], of observations as the networks see them."""
-        return self.actor_net.apply(actor, obs)
+        return cast(jax.Array, self.actor_net.apply(actor, obs))  # flax types it Any | (output, state)
 
     def policy(self, actor: Params, obs_norm: ObsNorm | None, obs: jax.Array) -> jax.Array:
         """pi_phi(s) of raw observations: standardized first where the run normalizes them."""
@@ -134,7 +134,7 @@ class TD3(struct.PyTreeNode):
     def q1(self, critic: Params, obs: jax.Array, action: jax.Array) -> jax.Array:
         """Q_theta1 alone: the first member of the critic ensemble (a C51 critic's mean)."""
         first = jax.tree.map(lambda p: p[:1], critic)
-        return self.values(self.critic_net(1).apply(first, obs, action))[0]
+        return self.values(cast(jax.Array, self.critic_net(1).apply(first, obs, action)))[0]
 
     def project(self, reward: jax.Array, discount: jax.Array, probs: jax.Array) -> jax.Array:
         """C51's target (Bellemare et al. 2017): the distribution of r + discount * Z, Z ~ ``probs`` on the
@@ -159,7 +159,8 @@ class TD3(struct.PyTreeNode):
         noise = c.policy_noise * jax.random.normal(noise_key, next_action.shape)  # step 6: per row and dim
         noise = jnp.clip(noise, -c.noise_clip, c.noise_clip)
         next_action = jnp.clip(next_action + noise, -1.0, 1.0)
-        next_out = self.critic_net().apply(state.critic_target, batch.next_obs, next_action)  # step 7
+        # step 7: the target critics at (s', a')
+        next_out = cast(jax.Array, self.critic_net().apply(state.critic_target, batch.next_obs, next_action))
         discount = c.gamma if batch.discount is None else batch.discount  # gamma^k for k-step returns
         if c.critic_atoms:
             # Step 8 for distributions: the target critic whose distribution has the lower mean, per row.
@@ -181,7 +182,7 @@ class TD3(struct.PyTreeNode):
         y = self.target(state, batch, noise_key)  # steps 5-9
 
         def critic_loss(critic: Params) -> tuple[jax.Array, jax.Array]:
-            out = self.critic_net().apply(critic, batch.obs, batch.action)  # step 10
+            out = cast(jax.Array, self.critic_net().apply(critic, batch.obs, batch.action))  # step 10
             if c.critic_atoms:  # the sum of the critics' cross-entropies to the projected target
                 cross_entropy = -jnp.sum(y * jax.nn.log_softmax(out, axis=-1), axis=-1)
                 return jnp.sum(jnp.mean(cross_entropy, axis=1)), self.values(out)

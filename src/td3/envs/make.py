@@ -10,7 +10,7 @@ from __future__ import annotations
 import difflib
 import importlib
 from collections.abc import Callable
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -61,8 +61,9 @@ def _make_from_id(env_id: str, **kwargs: Any) -> gym.Env:
         raise EnvError(f"cannot make {env_id!r}: {err}") from None
 
 
-def check_spaces(env: gym.Env) -> None:
-    """Raise EnvError unless observation and action spaces are Boxes with finite action bounds."""
+def check_spaces(env: gym.Env) -> tuple[gym.spaces.Box, gym.spaces.Box]:
+    """Raise EnvError unless observation and action spaces are Boxes with finite action bounds; else
+    return the two Boxes (observation, action)."""
     obs_space, act_space = env.observation_space, env.action_space
     if not isinstance(act_space, gym.spaces.Box):
         raise EnvError(
@@ -82,6 +83,7 @@ def check_spaces(env: gym.Env) -> None:
         )
     if np.any(high <= low):
         raise EnvError(f"action bounds need high > low, got low={low.tolist()} high={high.tolist()}")
+    return obs_space, act_space
 
 
 def make_env(
@@ -121,12 +123,12 @@ def make_env(
             raise EnvError(f"the env factory returned {type(base).__name__}, not a gymnasium.Env")
     else:
         raise EnvError(f"env must be an id, a gymnasium.Env or a factory, got {type(env).__name__}")
-    check_spaces(base)
+    obs_space, act_space = check_spaces(base)
     wrapped: gym.Env = base
-    if len(base.observation_space.shape) != 1:
+    if len(obs_space.shape) != 1:
         wrapped = FlattenObservation(wrapped)
-    shape = base.action_space.shape
-    if np.all(base.action_space.low == -1.0) and np.all(base.action_space.high == 1.0):
+    shape = act_space.shape
+    if np.all(act_space.low == -1.0) and np.all(act_space.high == 1.0):
         return wrapped  # already [-1, 1] (the MuJoCo tasks): the affine map is the identity, ~60 us a step
     return RescaleAction(
         wrapped, min_action=np.full(shape, -1.0, np.float32), max_action=np.full(shape, 1.0, np.float32)
@@ -136,9 +138,10 @@ def make_env(
 def space_info(env: gym.Env) -> dict[str, Any]:
     """JSON-ready description of the spaces the agent sees (after wrapping) and the env's own."""
     base = env.unwrapped
-    act = base.action_space
+    # Boxes both (make_env checked them): gymnasium types them as the Space they may be elsewhere
+    obs_space, act = cast(gym.spaces.Box, env.observation_space), cast(gym.spaces.Box, base.action_space)
     return {
-        "obs_dim": int(np.prod(env.observation_space.shape)),
+        "obs_dim": int(np.prod(obs_space.shape)),
         "act_dim": int(np.prod(act.shape)),
         "observation_space": str(base.observation_space),
         "action_space": str(act),

@@ -184,4 +184,5 @@ def load_playground(task: str, impl: str = "jax", env_id: str | None = None) -> 
         raise EnvError(f"unknown Playground task {task!r}; {hint}")
     config = registry.get_default_config(task)
     env = registry.load(task, config_overrides={"impl": impl})
-    return env, int(config.episode_length)
+    # ml_collections types a ConfigDict field as any value it may hold; Playground's episode_length is an int
+    return env, int(config.episode_length)  # pyright: ignore[reportArgumentType]

@@ -115,7 +115,9 @@ def save(root: Path, step: int, groups: dict[str, dict[str, np.ndarray]], meta: 
         for group, arrays in groups.items():
             current = tmp / f"{group}.npz"
             with open(current, "wb") as f:
-                np.savez(f, **arrays)
+                # numpy's stub types savez's **kwds beside a bool allow_pickle, which a dict of arrays
+                # could bind; no member is named allow_pickle
+                np.savez(f, **arrays)  # pyright: ignore[reportArgumentType]
                 f.flush()
                 os.fsync(f.fileno())
         current = tmp / "meta.json"
@@ -275,7 +277,8 @@ def _rng_ok(value: Any) -> bool:
     if not (_count(value.get("has_uint32"), 2) and _count(value.get("uinteger"), 2**32)):
         return False
     try:
-        np.random.PCG64(0).state = value
+        # numpy types the setter as its own TypedDict; the dict it takes is what the checks above ask for
+        np.random.PCG64(0).state = value  # pyright: ignore[reportAttributeAccessIssue]
     except (TypeError, ValueError, KeyError, OverflowError):
         return False
     return True
@@ -493,7 +496,8 @@ def _match(entries: list[_Npy], members: dict[str, Member], path: Path, label: s
 def _read_array(f: io.FileIO, e: _Npy, path: Path) -> np.ndarray:
     """The member's data read straight into its array, and checked against the archive's CRC-32."""
     flat = np.empty(math.prod(e.shape), e.dtype)
-    view = memoryview(flat.view(np.uint8))
+    # an ndarray has the buffer protocol; numpy's stubs declare it (__buffer__) only for Python >= 3.12
+    view = memoryview(flat.view(np.uint8))  # pyright: ignore[reportArgumentType]
     f.seek(e.start)
     got = 0
     while got < len(view):
@@ -559,6 +563,7 @@ def load(
     if expect is not None and only is None:  # all of it, as a resume reads it: the keys its loop needs too
         _check_meta(meta, folder, meta_path, expect.meta)
     groups = {}
+    group: str  # _check_meta checked meta["groups"]: a list of names
     for group in meta["groups"]:
         if only is not None and group not in only:
             continue

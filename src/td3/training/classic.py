@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from td3.agent.config import TD3Config
-from td3.agent.learners import learner
+from td3.agent.learners import LearnerState, learner
 from td3.agent.networks import act_on_host
 from td3.agent.replay import ReplayBuffer
 from td3.agent.update import TD3, Batch, TrainState
@@ -90,7 +90,7 @@ class Episode:
 class Carry:
     """Everything the loop carries from one env step to the next; a checkpoint saves all of it."""
 
-    state: TrainState
+    state: LearnerState  # TD3's TrainState, or TD7State in td3.training.td7's loop
     buffer: ReplayBuffer
     rng: np.random.Generator
     episode: Episode
@@ -166,7 +166,7 @@ class ClassicLoop:
     def steps_done(self, carry: Carry) -> int:
         return carry.t
 
-    def train_state(self, carry: Carry) -> TrainState:
+    def train_state(self, carry: Carry) -> LearnerState:
         return carry.state
 
     def save_groups(self, carry: Carry) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, Any]]:
@@ -242,6 +242,7 @@ class ClassicLoop:
         if carry.t % c.log_every:
             return carry, None
         now = time.perf_counter()
+        assert self._tick is not None  # set with self._updates in the first chunk
         tick_t, tick_step = self._tick
         rate = (carry.t - tick_step) / (now - tick_t)
         self._tick = (now, carry.t)
@@ -299,6 +300,7 @@ class ClassicLoop:
         c, t, buffer, rng = self.config, carry.t, carry.buffer, carry.rng
         if not (t > c.start_steps and len(buffer) >= c.batch_size):
             return
+        assert self._updates is not None  # advance set it before the first step
         if c.update_every > 1:
             if t % c.update_every == 0:
                 # update_every updates in one call (Spinning Up's schedule; off by default), each on

@@ -32,8 +32,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from td3.agent.config import TD3Config
-from td3.agent.learners import Learner
-from td3.agent.update import TrainState
+from td3.agent.learners import Learner, LearnerState
 from td3.errors import CheckpointError, ConfigError, TD3Error, WriteError, write_error
 from td3.store import checkpoint, rundir
 from td3.store.logs import Progress, RunLogger
@@ -48,7 +47,7 @@ class TrainResult:
 
     run_dir: Path
     agent: Learner
-    state: TrainState
+    state: LearnerState
     steps: int
     eval_returns: np.ndarray
     action_low: np.ndarray
@@ -140,8 +139,11 @@ class Session:
 class Loop(Protocol):
     """What a training loop supplies; ``Carry`` is whatever state it carries between chunks."""
 
-    agent: Learner
-    config: TD3Config
+    @property
+    def agent(self) -> Learner: ...
+
+    @property
+    def config(self) -> TD3Config: ...
 
     def fresh(self) -> Any:
         """The carry before the first env step."""
@@ -172,8 +174,8 @@ class Loop(Protocol):
         """The returns of one deterministic evaluation of the carry's policy."""
         ...
 
-    def train_state(self, carry: Any) -> TrainState:
-        """The carry's TrainState (what ``td3.load`` reads back)."""
+    def train_state(self, carry: Any) -> LearnerState:
+        """The carry's learner state (what ``td3.load`` reads back)."""
         ...
 
 
@@ -224,7 +226,7 @@ class Lifecycle:
 
             def evaluation(carry: Any, step: int) -> np.ndarray:
                 returns = np.asarray(loop.evaluate(carry), np.float64)
-                logger.evaluation(step, returns, time.perf_counter() - t_start)
+                session.logger.evaluation(step, returns, time.perf_counter() - t_start)
                 bar.evaluated(step, float(returns.mean()), float(returns.std()))
                 if self.hooks.on_evaluation is not None:
                     self.hooks.on_evaluation(step, returns)

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, cast
 
 import jax
 import numpy as np
@@ -132,7 +132,7 @@ class TD7Loop(ClassicLoop):
     # -- acting and learning -----------------------------------------------------------------
 
     def _mean_action(self, carry: Carry) -> Any:
-        return self._act(self.agent.exploring(carry.state), carry.episode.obs)
+        return self._act(self.agent.exploring(cast(TD7State, carry.state)), carry.episode.obs)
 
     def _random(self, carry: Carry) -> bool:
         return not carry.allow_train
@@ -153,23 +153,25 @@ class TD7Loop(ClassicLoop):
     def _train(self, carry: Carry, updates: int) -> None:
         """``updates`` of TD7's update, each on a batch sampled after the previous one's priorities."""
         c, buffer, rng = self.config, carry.buffer, carry.rng
+        assert self._updates is not None  # advance set it before the first step
+        lap_buffer = cast(PrioritizedReplay, buffer)  # what _new_buffer makes where c.lap: used only then
         for _ in range(updates):
             if c.policy_checkpoints:
                 carry.schedule.before_update(self._updates)
             if c.lap:
-                batch, idx = buffer.sample_prioritized(rng, c.batch_size)
+                batch, idx = lap_buffer.sample_prioritized(rng, c.batch_size)
             else:
                 batch, idx = buffer.sample(rng, c.batch_size), None
             carry.state, m, prio = self._td7_update(carry.state, batch)
             self._updates += 1
             self._metrics.append(m)
             if idx is not None:
-                buffer.update_priority(idx, np.asarray(prio))
+                lap_buffer.update_priority(idx, np.asarray(prio))
                 if self._updates % c.target_update_rate == 0:
-                    buffer.reset_max_priority()
+                    lap_buffer.reset_max_priority()
 
     def evaluate(self, carry: Carry) -> np.ndarray:
-        return self._evaluate_params(self.agent.deployed(carry.state))
+        return self._evaluate_params(self.agent.deployed(cast(TD7State, carry.state)))
 
 
 __all__ = ["CheckpointSchedule", "Episode", "TD7Loop"]

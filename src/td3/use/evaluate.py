@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import cast
 
 import gymnasium as gym
 import numpy as np
@@ -32,7 +33,8 @@ def evaluate(
     n = len(envs)
     returns = np.zeros(episodes, np.float64)
     lengths = np.zeros(episodes, np.int64)
-    obs = np.zeros((max(n, EVAL_BATCH), int(np.prod(envs[0].observation_space.shape))), np.float32)
+    obs_space = cast(gym.spaces.Box, envs[0].observation_space)  # make_env's: a Box (gymnasium types a Space)
+    obs = np.zeros((max(n, EVAL_BATCH), int(np.prod(obs_space.shape))), np.float32)
     slot_episode = [-1] * n  # which episode each env is running, -1 = idle
     next_episode = 0
 
@@ -54,7 +56,7 @@ def evaluate(
             if ep < 0:
                 continue
             o, r, terminated, truncated, _ = envs[slot].step(actions[slot])
-            if not (np.all(np.isfinite(o)) and np.isfinite(r)):
+            if not (np.all(np.isfinite(o)) and np.isfinite(float(r))):
                 raise NonFiniteError(
                     f"evaluation episode {ep} produced a non-finite observation or reward at its "
                     f"step {lengths[ep] + 1}; check the environment"

@@ -22,6 +22,9 @@ Both carry the same metadata: env id, obs/act sizes and bounds, td3 version, the
 with ``matmul_dtype=bfloat16`` holds float32 parameters; they are exported as they are and the export
 computes in float32, so its actions differ from ``td3.load``'s bfloat16 policy by bfloat16 rounding.
 
+With ``card=True`` (``td3 export``'s default) a Hugging Face model card, README.md, is written beside the
+file (``td3.use.card``), so the folder can be uploaded to the Hub as it is.
+
 onnx is imported only inside the functions that need it (the ``export`` extra), so ``import td3`` stays
 light. The module is callable: ``td3.export(DIR, path)`` is ``td3.use.export.export(DIR, path)``.
 """
@@ -55,6 +58,7 @@ class Exported:
     format: str
     metadata: dict[str, Any]
     notes: list[str] = field(default_factory=list)
+    card: Path | None = None  # the model card (README.md) written beside it, where asked for
 
 
 def config_digest(config: dict[str, Any]) -> str:
@@ -255,7 +259,7 @@ def onnx_model(arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> Any:
 
     n_actor = len(_layers(arrays, ""))
     if meta.get("architecture", "mlp") == "td7":
-        inits.append(numpy_helper.from_array(np.float32(AVG_L1_EPS), "avg_l1_eps"))
+        inits.append(numpy_helper.from_array(np.asarray(AVG_L1_EPS, np.float32), "avg_l1_eps"))
         h = avg_l1_norm(dense("", 0, x))
         n_encoder = len(_layers(arrays, "encoder_"))
         if n_encoder:
@@ -277,7 +281,9 @@ def onnx_model(arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> Any:
             h = dense("", i, h)
             if i < n_actor - 1:
                 h = act("Relu", h, f"h_{i}")
-    inits += [numpy_helper.from_array(np.float32(v), k) for k, v in (("minus_one", -1.0), ("one", 1.0))]
+    inits += [
+        numpy_helper.from_array(np.asarray(v, np.float32), k) for k, v in (("minus_one", -1.0), ("one", 1.0))
+    ]
     nodes += [
         helper.make_node("Tanh", [h], ["tanh"], name="tanh"),  # pi(s)
         # onnxruntime's tanh approximation can return 1.0000002 (JAX's never exceeds 1): clip to [-1, 1].
@@ -344,7 +350,9 @@ def _write_atomic(path: Path, data: bytes | None = None, arrays: dict[str, np.nd
 
     if arrays is not None:
         buffer = io.BytesIO()
-        np.savez(buffer, **arrays)
+        # numpy's stub types savez's **kwds beside a bool allow_pickle, which a dict of arrays could bind;
+        # no array is named allow_pickle
+        np.savez(buffer, **arrays)  # pyright: ignore[reportArgumentType]
         data = buffer.getvalue()
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -354,19 +362,39 @@ def _write_atomic(path: Path, data: bytes | None = None, arrays: dict[str, np.nd
 
 
 def export(
-    run_dir: str | Path, path: str | Path, format: str | None = None, *, force: bool = False
+    run_dir: str | Path,
+    path: str | Path,
+    format: str | None = None,
+    *,
+    force: bool = False,
+    card: bool = False,
 ) -> Exported:
     """Write the deterministic policy of ``run_dir``'s latest checkpoint to ``path``.
 
     ``format``: "onnx" or "npz" (default: from the suffix, .npz -> npz, else onnx). An existing
-    ``path`` is refused unless ``force``. Raises a TD3Error (one line) on bad input, writing nothing.
+    ``path`` is refused unless ``force``. ``card``: also write a Hugging Face model card, README.md,
+    beside ``path`` (``td3.use.card``; ``td3 export`` does by default); where a README.md (or a curve.png
+    or video.mp4 not the run's own) is there already and ``force`` is off, the card is not written and
+    ``notes`` says so. Raises a TD3Error (one line) on bad input, writing nothing.
     """
+    from td3.use.card import card_blocker, write_card
+
     path = Path(path)
     fmt = infer_format(path, format)
     if path.is_dir():
         raise ExportError(f"{path} is a directory; give the file to write, e.g. {path / ('policy.' + fmt)}")
     if path.exists() and not force:
         raise ExportError(f"{path} already exists; pass --force (td3.export: force=True) to overwrite it")
+    skipped = None
+    blocker = card_blocker(run_dir, path, force) if card else None
+    if blocker is not None:  # the policy is what was asked for; the card never overwrites someone's file
+        card, skipped = (
+            False,
+            (
+                f"{blocker} already exists, so no model card was written beside {path.name} "
+                "(--force replaces it; --no-card asks for none)"
+            ),
+        )
     if fmt == "onnx":
         _require_onnx()  # before the checkpoint is read, so a missing extra fails at once
     weights, meta = policy_arrays(run_dir)
@@ -386,7 +414,10 @@ def export(
         if standardizer is not None:
             arrays["obs_mean"], arrays["obs_std"] = standardizer
         _write_atomic(path, arrays={**arrays, **weights})
-    return Exported(path, fmt, meta, notes)
+    written = write_card(run_dir, path, fmt, meta, notes, force=force) if card else None
+    if skipped is not None:
+        notes.append(skipped)
+    return Exported(path, fmt, meta, notes, written)
 
 
 class NumpyPolicy:

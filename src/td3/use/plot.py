@@ -20,6 +20,7 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 
@@ -58,19 +59,25 @@ LEGEND_INSIDE_CHARS = 60  # longer labels go below the axes, where the figure gr
 
 def setting_label(record: dict) -> str:
     """The preset's name, then each config field whose value differs from that preset's."""
+    return ", ".join([str(record.get("preset", "")), *changed_fields(record)])
+
+
+def changed_fields(record: dict, bookkeeping: bool = False) -> list[str]:
+    """``field=value`` (as ``--set`` takes it) for each config field of config.json's ``record`` that
+    differs from its preset's value; none where the preset is not a built-in one. ``bookkeeping`` keeps
+    the fields that change only what is logged or saved (checkpoint_every, log_every)."""
     name, config = str(record.get("preset", "")), record.get("config")
     if not isinstance(config, dict):
-        return name
+        return []
     try:
         base = preset(name, record.get("env_id") or record.get("env_name")).to_dict()
     except TD3Error:  # not a built-in preset: nothing to compare with
-        return name
-    changed = [
+        return []
+    return [
         f"{key}={_shown(value)}"
         for key, value in sorted(config.items())
-        if key in base and key not in _BOOKKEEPING and base[key] != value
+        if key in base and (bookkeeping or key not in _BOOKKEEPING) and base[key] != value
     ]
-    return ", ".join([name, *changed])
 
 
 def _shown(value: object) -> str:
@@ -202,7 +209,8 @@ def wall_curve(runs: Sequence[Run]) -> Curve:
     for run in runs:
         if run.wall_s is None:
             raise RunDirError(f"{run.path}/eval.csv has no wall_s column to plot against wall-clock time")
-    walls = [np.maximum.accumulate(r.wall_s) for r in runs]  # rows are in step order
+    # rows are in step order; no wall_s is None (checked above)
+    walls = [np.maximum.accumulate(cast(np.ndarray, r.wall_s)) for r in runs]
     start, end = max(w[0] for w in walls), min(w[-1] for w in walls)
     grid = np.unique(np.concatenate(walls))
     grid = grid[(grid >= start) & (grid <= end)]
@@ -295,10 +303,11 @@ def plot_runs(
         if c.band:
             label += f" ({c.band})"
         marker = "o" if c.steps.size <= 25 else None
-        steps = {"drawstyle": "steps-post"} if x == "wall" else {}  # the latest evaluation by then
+        # against wall-clock time, the latest evaluation by then
+        steps: dict[str, Any] = {"drawstyle": "steps-post"} if x == "wall" else {}
         ax.plot(c.steps, c.mean, color=color, lw=2, marker=marker, ms=4, label=label, **steps)
         if c.band:
-            where = {"step": "post"} if x == "wall" else {}
+            where: dict[str, Any] = {"step": "post"} if x == "wall" else {}
             ax.fill_between(c.steps, c.low, c.high, color=color, alpha=0.2, lw=0, **where)
     if ref is not None:
         ax.axhline(ref, color="0.3", ls="--", lw=1.5, label=f"{ref_label}: {ref:g}")

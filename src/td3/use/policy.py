@@ -12,9 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from td3.agent.config import TD3Config
-from td3.agent.learners import Learner, learner
+from td3.agent.learners import Learner, LearnerState, learner
 from td3.agent.normalize import ObsNorm
-from td3.agent.update import TrainState
 from td3.errors import CheckpointError
 from td3.store import checkpoint, expect
 
@@ -60,8 +59,9 @@ class Loaded:
     step: int
 
 
-def train_state_from(agent: Learner, groups: dict[str, dict[str, np.ndarray]], run_dir: Path) -> TrainState:
-    """The TrainState stored in a checkpoint's ``state`` group, checked against ``agent``'s networks."""
+def train_state_from(agent: Learner, groups: dict[str, dict[str, np.ndarray]], run_dir: Path) -> LearnerState:
+    """The learner's state (TrainState, or TD7State for td7) stored in a checkpoint's ``state`` group,
+    checked against ``agent``'s networks."""
     if "state" not in groups:
         raise CheckpointError(f"checkpoint in {run_dir} holds no network state")
     template = jax.eval_shape(agent.init, jax.random.PRNGKey(0))  # shapes and dtypes: no network is built
@@ -75,6 +75,7 @@ def load(run_dir: str | Path) -> Loaded:
     expected = expect.of_run(run_dir)  # config.json's settings and spaces, checked; what the state must be
     groups, meta = checkpoint.load(run_dir / "checkpoints", only=("state",), expect=expected)  # no replay
     config, record = expected.config, expected.record
+    assert config is not None  # expect.of_run gives the run's config
     spaces = record["spaces"]
     agent = learner(config, spaces["obs_dim"], spaces["act_dim"])
     state = train_state_from(agent, groups, run_dir)

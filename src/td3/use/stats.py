@@ -7,7 +7,9 @@ Everything is computed from the evaluation curves of run directories (``plot.rea
 - ``t_interval``: mean over seeds and its two-sided Student-t confidence interval, mean +- t * s / sqrt(n)
   (scipy.stats.t); it says where the mean over *seeds* would lie, not where one seed's return would;
 - ``iqm``: the interquartile mean, the mean of the middle 50% of seeds (scipy.stats.trim_mean, 25% off
-  each end; Agarwal et al. 2021, the statistic rliable reports);
+  each end; Agarwal et al. 2021: the very function rliable's ``aggregate_iqm`` calls, kept here so that
+  ``td3 sweep`` and ``td3 plot`` need no rliable; ``td3 compare`` takes every metric and interval from
+  rliable itself, td3.use.compare);
 - ``best_mean``: the paper's statistic (Fujimoto et al. 2018, Table 1), the max over evaluations of the
   mean over seeds.
 """

@@ -188,7 +188,8 @@ def _follow_the_body(env: Any) -> None:
         return
     import mujoco
 
-    camera = mujoco.mj_name2id(env.unwrapped.model, mujoco.mjtObj.mjOBJ_CAMERA, "track")
+    # mujoco's compiled bindings ship no type stubs, so pyright cannot see these two names
+    camera = mujoco.mj_name2id(env.unwrapped.model, mujoco.mjtObj.mjOBJ_CAMERA, "track")  # pyright: ignore[reportAttributeAccessIssue]
     if camera >= 0:
         renderer.camera_id = camera
 
@@ -332,7 +333,9 @@ def frame_strip(video_path: str | Path, out_path: str | Path, frames: int = 6) -
     try:
         with warnings.catch_warnings():  # ffmpeg starts by fork+exec; JAX warns about any fork
             warnings.filterwarnings("ignore", r"os\.fork\(\) was called", RuntimeWarning)
-            video = imageio.mimread(str(video_path), memtest=False)
+            # imageio leaves memtest unannotated (typed str by its default "256MB"); it documents and takes
+            # a bool, an int, a float or a str
+            video = imageio.mimread(str(video_path), memtest=False)  # pyright: ignore[reportArgumentType]
     except (OSError, ValueError) as err:
         raise RenderError(f"cannot read {video_path}: {err}") from None
     if not video:
