@@ -18,6 +18,27 @@ import pytest
 sys.path.insert(0, os.path.dirname(__file__))
 
 REQUIRE_ALL = "TD3_REQUIRE_ALL"
+CACHE = "JAX_COMPILATION_CACHE_DIR"
+_made_cache: list[str] = []
+
+
+def _share_compiled_programs() -> None:
+    """One JAX compilation cache for this test session: its workers and every process its tests start
+    (td3 commands, sweep trials) reuse what another compiled. Most tests build the same tiny networks,
+    and on a CPU XLA's compile is most of their time. Set before JAX is imported (it reads these then);
+    a cache hit runs the same executable a compile would make. A fresh folder per session."""
+    if os.environ.get(CACHE):
+        return  # a worker of this session (the controller set it), or the caller's own choice
+    import tempfile
+
+    folder = tempfile.mkdtemp(prefix="td3-jax-cache-")
+    _made_cache.append(folder)
+    os.environ[CACHE] = folder
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+    os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "-1"
+
+
+_share_compiled_programs()
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -25,6 +46,25 @@ def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line(
         "markers", "needs_module(name, install): needs an optional module; install says how to get it"
     )
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    import shutil
+
+    for folder in _made_cache:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
+    """``-n auto`` (pyproject's addopts): one worker per core this process may use, at most 4 (each
+    worker holds its own JAX, ~0.5 GB, and several tests start processes of their own)."""
+    return max(1, min(4, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """The Ray tests first: they are one group on one worker and the longest chain of the suite, so the
+    other workers take the rest meanwhile instead of waiting for them at the end."""
+    items.sort(key=lambda item: item.get_closest_marker("xdist_group") is None)
 
 
 def missing(item: pytest.Item) -> str | None:

@@ -26,15 +26,19 @@ AFTER = "TD3_TEST_RUN_AFTER"  # a status.json that SunkAfter-v0 waits to say com
 class FlatEnv(gym.Env):
     """One step of reward ``reward`` after another, 20 to an episode: every return is 20 * reward.
 
-    ``after``: make the env only once the run whose status.json the environment variable AFTER names is
-    complete (up to 10 minutes): a trial that comes second whichever order the scheduler starts it in.
+    ``after``: the first reset waits until the run whose status.json the environment variable AFTER names
+    is complete (up to 10 minutes): a trial that comes second whichever order the scheduler starts it in.
+    The wait is in reset, not in __init__: the sweep's driver makes each env once to check its spaces.
     """
 
     def __init__(self, reward: float = 0.0, after: bool = False):
         self.observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
-        self.reward, self.t = reward, 0
-        if after:
+        self.reward, self.t, self.after = reward, 0, after
+
+    def _wait(self) -> None:
+        if self.after:
+            self.after = False
             status = Path(os.environ[AFTER])  # a KeyError here: the variable did not reach the Ray worker
             deadline = time.monotonic() + 600
             while time.monotonic() < deadline:
@@ -45,6 +49,7 @@ class FlatEnv(gym.Env):
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
+        self._wait()
         self.t = 0
         return np.zeros(1, np.float32), {}
 

@@ -26,7 +26,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-pytestmark = pytest.mark.needs_module("ray", 'the extra: pip install -e ".[sweep]"')
+pytestmark = [
+    pytest.mark.needs_module("ray", 'the extra: pip install -e ".[sweep]"'),
+    pytest.mark.xdist_group("ray"),  # one Ray instance at a time: these tests run on one worker
+]
 
 TESTS = Path(__file__).parent
 SETS = {

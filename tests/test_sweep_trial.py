@@ -19,6 +19,7 @@ from tiny_pendulum import FIELDS, STEPS, actor, eval_rows
 import td3
 import td3.store.checkpoint
 import td3.store.rundir
+import td3.training.run
 from td3.store.rundir import write_json_atomic
 from td3.sweeps import trial as sweep  # the trial's module (td3.sweep is the function)
 from td3.sweeps.driver import unfinished
@@ -97,6 +98,29 @@ def test_a_scheduler_stop_is_written_once_and_first(trial, monkeypatch: pytest.M
     assert [r["step"] for r in tune.reports] == [0, 300, 600, 900]
     assert [int(r[0]) for r in eval_rows(run)[1:]][-1] == 900
     assert unfinished(run.parents[2]) == []  # final: --resume leaves it alone
+
+
+def test_an_error_while_tune_ends_a_stopped_trial_leaves_the_stop_written(
+    trial, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # After its stop Tune ends the process under the trial's thread; what unwinds then can fail on
+    # module globals already gone (seen once: "'NoneType' object has no attribute 'close'" after an
+    # ASHA stop). That error must not turn the written stop into "to be retried".
+    run, config, written = trial
+    fake_tune(monkeypatch, stop_at=600)
+    train = td3.training.run.train
+
+    def dying(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return train(*args, **kwargs)
+        except BaseException:
+            raise AttributeError("'NoneType' object has no attribute 'close'") from None
+
+    monkeypatch.setattr(td3.training.run, "train", dying)
+    with pytest.raises(AttributeError):
+        sweep.trial_main(config)
+    assert ends(written) == [("interrupted", 600, "stopped early by the sweep's scheduler at step 600")]
+    assert json.loads((run / "status.json").read_text())["message"].startswith("stopped early")
 
 
 def test_a_stop_at_the_final_checkpoint_is_complete(trial, straight, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -82,6 +82,7 @@ class _Reporter:
         self.tune, self.run_dir, self.steps, self.config, self.extra = tune, run_dir, steps, config, extra
         self.last: dict[str, Any] = {"step": 0, "return_mean": math.nan, "return_std": math.nan}
         self.pending: dict[str, Any] | None = None
+        self.stopped = False  # the scheduler stopped the trial in tune.report; its status is written
         with contextlib.suppress(TD3Error):  # a resumed trial: its last evaluation so far
             from td3.use.plot import read_run
 
@@ -119,6 +120,7 @@ class _Reporter:
         except SystemExit:
             from td3.training.lifecycle import StopRun
 
+            self.stopped = True
             if step >= self.steps and checkpoint:
                 rundir.set_status(self.run_dir, "complete", step)
             else:
@@ -155,6 +157,7 @@ def trial_main(config: dict[str, Any]) -> None:
     status = read_status(run_dir)
     if status.get("status") in ("complete", "failed"):
         return  # finished before the driver could record it: leave its files exactly as they are
+    reporter: _Reporter | None = None
     try:
         cfg = preset(spec["preset"], spec["env"], **from_json(spec["overrides"]))
         reporter = _Reporter(tune, run_dir, steps, cfg, extra)
@@ -218,8 +221,10 @@ def trial_main(config: dict[str, Any]) -> None:
         print(f"td3 sweep: trial {spec['dir']} failed: {message}", file=sys.stderr, flush=True)
     except Exception as err:
         # Anything else (out of memory, a lost file system) may pass: Tune retries the trial from its
-        # checkpoint (max_failures), so the run is not left marked failed by the loop.
-        if (run_dir / "config.json").is_file():
+        # checkpoint (max_failures), so the run is not left marked failed by the loop. After the
+        # scheduler's stop the process is being ended under this thread (module globals gone, hence
+        # errors like "'NoneType' object has no attribute ..."): the stop's status stands.
+        if (run_dir / "config.json").is_file() and not (reporter is not None and reporter.stopped):
             from td3.store.rundir import set_status
 
             step = int(read_status(run_dir).get("step", 0))
