@@ -26,6 +26,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from td3.sweeps.driver import unfinished
+
 pytestmark = [
     pytest.mark.needs_module("ray", 'the extra: pip install -e ".[sweep]"'),
     pytest.mark.xdist_group("ray"),  # one Ray instance at a time: these tests run on one worker
@@ -332,7 +334,10 @@ def test_killed_worker_restarts_from_its_checkpoint(grid_sweep, ray_tmp: str, tm
     assert summary_rows(out)[("Pendulum-v1", SETTING)]["seeds_done"] == "1"
 
 
-def test_killed_driver_then_resume(grid_sweep, ray_tmp: str, tmp_path: Path) -> None:
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT], ids=["kill-9", "ctrl-c"])
+def test_killed_driver_then_resume(sig: int, grid_sweep, ray_tmp: str, tmp_path: Path) -> None:
+    # Ctrl-C: Tune stops the running trial as its scheduler would; it must stay resumable (seen once:
+    # it read as stopped early, and --resume skipped it for good).
     ref, _, _ = grid_sweep
     out = tmp_path / "sweep"
     runs = [out / "Pendulum-v1" / SETTING / f"s{s}" for s in (0, 1)]
@@ -349,13 +354,14 @@ def test_killed_driver_then_resume(grid_sweep, ray_tmp: str, tmp_path: Path) -> 
             return any(done) and any(midway)
 
         wait_for(one_done_one_midway, 300, "one trial done and one midway", driver)
-        os.kill(driver.pid, signal.SIGKILL)
-        driver.wait(timeout=30)
+        os.kill(driver.pid, sig)
+        driver.wait(timeout=120)
     finally:
         if driver.poll() is None:
             driver.kill()
     finished = [r for r in runs if status_of(r) == "complete"]
     assert len(finished) == 1
+    assert [t["dir"] for t in unfinished(out)] == [str(r.relative_to(out)) for r in runs if r not in finished]
     kill_ray(ray_tmp)  # whatever of the killed driver's local Ray outlived it
     # The worst a kill mid-upload does to Tune's own state (seen once: an empty search-state file):
     # every file of it torn. td3's files are the record, so the resume must not care.

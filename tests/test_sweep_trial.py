@@ -23,7 +23,7 @@ import td3.training.run
 from td3.store.rundir import write_json_atomic
 from td3.sweeps import trial as sweep  # the trial's module (td3.sweep is the function)
 from td3.sweeps.driver import unfinished
-from td3.sweeps.plan import SPEC_FILE, SWEEP_FORMAT
+from td3.sweeps.plan import INTERRUPTED_FILE, SPEC_FILE, SWEEP_FORMAT
 
 SEED = 4
 
@@ -65,7 +65,8 @@ def trial(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> tuple[Path, dict, 
     out = tmp_path / "sweep"
     out.mkdir()
     write_json_atomic(out / SPEC_FILE, {"format": SWEEP_FORMAT, "steps": STEPS, "trials": [spec]})
-    config = {"trial": {**spec, "out": str(out), "preset": "fujimoto", "steps": STEPS, "cpus": 1}}
+    trial = {**spec, "out": str(out), "preset": "fujimoto", "steps": STEPS, "cpus": 1, "scheduler": "asha"}
+    config = {"trial": trial}
     return out / spec["dir"], config, written
 
 
@@ -121,6 +122,33 @@ def test_an_error_while_tune_ends_a_stopped_trial_leaves_the_stop_written(
         sweep.trial_main(config)
     assert ends(written) == [("interrupted", 600, "stopped early by the sweep's scheduler at step 600")]
     assert json.loads((run / "status.json").read_text())["message"].startswith("stopped early")
+
+
+@pytest.mark.parametrize("why", ["no scheduler", "driver interrupted"])
+def test_a_stop_that_is_not_the_schedulers_leaves_the_trial_for_resume(
+    why: str, trial, straight, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Tune stops trials in the same way when its scheduler decides to and when the driver gets Ctrl-C.
+    # Seen once: a Ctrl-C'd sweep without a scheduler marked its running trial "stopped early", which
+    # --resume then skipped for good. A stop is the scheduler's only in a sweep that has one and whose
+    # driver has not written INTERRUPTED_FILE (it does so before Tune stops anything).
+    run, config, written = trial
+    if why == "no scheduler":
+        config["trial"]["scheduler"] = None
+    else:
+        (run.parents[2] / INTERRUPTED_FILE).write_text("")
+    fake_tune(monkeypatch, stop_at=900)
+    with pytest.raises(SystemExit):
+        sweep.trial_main(config)
+    message = f"stopped with its sweep at step 900; `td3 sweep --resume {run.parents[2]}` continues it"
+    assert ends(written) == [("interrupted", 900, message)]
+    assert [t["dir"] for t in unfinished(run.parents[2])] == ["P/custom/s4"]
+    (run.parents[2] / INTERRUPTED_FILE).unlink(missing_ok=True)  # the next driver removes it
+    fake_tune(monkeypatch)
+    sweep.trial_main(config)  # what --resume runs: from the checkpoint at 600, to the straight run's end
+    assert ends(written)[-1] == ("complete", STEPS, "")
+    np.testing.assert_array_equal(actor(run), actor(straight))
+    assert eval_rows(run) == eval_rows(straight)
 
 
 def test_a_stop_at_the_final_checkpoint_is_complete(trial, straight, monkeypatch: pytest.MonkeyPatch) -> None:

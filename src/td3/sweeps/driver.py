@@ -26,6 +26,7 @@ Ray is imported only inside the functions that use it: ``import td3`` does not p
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import shutil
@@ -38,6 +39,7 @@ from td3.agent.config import preset
 from td3.errors import ConfigError, RunDirError
 from td3.store import checkpoint, rundir
 from td3.sweeps.plan import (
+    INTERRUPTED_FILE,
     OUTCOMES_FILE,
     RAY_MISSING,
     SCHEDULERS,
@@ -187,6 +189,7 @@ def _tuner(out: Path, spec: dict[str, Any], trials: list[dict[str, Any]], quiet:
             "preset": spec["preset"],
             "steps": spec["steps"],
             "cpus": spec["cpus_per_trial"],
+            "scheduler": spec["scheduler"],  # whether a Tune stop can be the scheduler's (trial.py)
         }
         for t in trials
     ]
@@ -206,8 +209,37 @@ def _tuner(out: Path, spec: dict[str, Any], trials: list[dict[str, Any]], quiet:
             failure_config=tune.FailureConfig(max_failures=spec["max_failures"]),
             checkpoint_config=tune.CheckpointConfig(num_to_keep=1),
             verbose=0 if quiet else 1,
+            callbacks=[_interrupt_marker(tune, out)],
         ),
     )
+
+
+def _interrupt_marker(tune: Any, out: Path) -> Any:
+    """A Tune callback that, once Tune has set its Ctrl-C handler (fit() does, then calls the callbacks'
+    setup), puts one in front of it that first writes ``out/INTERRUPTED_FILE``: the trials Tune then
+    stops read it and stay resumable instead of reading as stopped early by the scheduler."""
+    import signal
+    import threading
+
+    class MarkInterrupted(tune.Callback):
+        def setup(self, **info: Any) -> None:
+            if threading.current_thread() is not threading.main_thread():
+                return  # signal handlers only from the main thread; Tune sets none either then
+            for sig in (signal.SIGINT, getattr(signal, "SIGUSR1", None)):
+                if sig is None:
+                    continue
+                tunes = signal.getsignal(sig)
+                if not callable(tunes):
+                    continue
+
+                def marked(signum: int, frame: Any, tunes: Any = tunes) -> None:
+                    with contextlib.suppress(OSError):
+                        (out / INTERRUPTED_FILE).write_text("the sweep's driver was interrupted\n")
+                    tunes(signum, frame)
+
+                signal.signal(sig, marked)
+
+    return MarkInterrupted()
 
 
 def _record_outcomes(out: Path, results: Any) -> None:
@@ -237,12 +269,15 @@ def _run(out: Path, spec: dict[str, Any], address: str | None, cpus: int | None,
     if trials:
         # A previous driver's Tune state is not read back (see the module's docstring): start afresh.
         shutil.rmtree(out / TUNE_DIR, ignore_errors=True)
+        (out / INTERRUPTED_FILE).unlink(missing_ok=True)  # a previous driver's, now resumed
         _start_ray(address, cpus, int(spec["cpus_per_trial"]), quiet, out)
         try:
             results = _tuner(out, spec, trials, quiet).fit()
             _record_outcomes(out, results)
         finally:
             ray.shutdown()
+            with contextlib.suppress(OSError):  # every trial has stopped: the marker has done its job
+                (out / INTERRUPTED_FILE).unlink(missing_ok=True)
     summary = summarize(out)
     if not quiet:
         print(summary.table())

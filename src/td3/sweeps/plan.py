@@ -22,6 +22,9 @@ SPEC_FILE = "sweep.json"
 OUTCOMES_FILE = "outcomes.json"
 SUMMARY_FILE = "summary.csv"
 TUNE_DIR = "tune"  # Ray Tune's experiment folder under DIR
+# Written by the driver when it is interrupted (Ctrl-C), before Tune stops the trials: a trial stopped
+# then is resumable, not stopped early by the scheduler.
+INTERRUPTED_FILE = "interrupted"
 RAY_MISSING = 'td3 sweep needs Ray (Tune): pip install -e ".[sweep]" (or pip install "td3[sweep]")'
 SCHEDULERS = ("asha",)
 SAMPLERS = ("loguniform", "uniform", "choice")

@@ -20,7 +20,7 @@ import numpy as np
 from td3.agent.config import TD3Config, preset
 from td3.errors import RunLockedError, TD3Error, WriteError
 from td3.store import checkpoint, rundir
-from td3.sweeps.plan import from_json, read_status
+from td3.sweeps.plan import INTERRUPTED_FILE, from_json, read_status
 
 _HELD_LOCKS: list[Any] = []  # the core lock this worker holds; the kernel drops it when the process dies
 
@@ -77,9 +77,10 @@ class _Reporter:
     """The loop's Hooks for a Tune trial: every evaluation reported, every checkpoint handed over."""
 
     def __init__(
-        self, tune: Any, run_dir: Path, steps: int, config: TD3Config, extra: dict[str, Any]
+        self, tune: Any, run_dir: Path, spec: dict[str, Any], config: TD3Config, extra: dict[str, Any]
     ) -> None:
-        self.tune, self.run_dir, self.steps, self.config, self.extra = tune, run_dir, steps, config, extra
+        self.tune, self.run_dir, self.spec, self.config, self.extra = tune, run_dir, spec, config, extra
+        self.steps = int(spec["steps"])
         self.last: dict[str, Any] = {"step": 0, "return_mean": math.nan, "return_std": math.nan}
         self.pending: dict[str, Any] | None = None
         self.stopped = False  # the scheduler stopped the trial in tune.report; its status is written
@@ -124,12 +125,7 @@ class _Reporter:
             if step >= self.steps and checkpoint:
                 rundir.set_status(self.run_dir, "complete", step)
             else:
-                rundir.set_status(
-                    self.run_dir,
-                    "interrupted",
-                    step,
-                    f"stopped early by the sweep's scheduler at step {step}",
-                )
+                rundir.set_status(self.run_dir, "interrupted", step, stop_message(self.spec, step))
             raise StopRun from None
 
     def flush(self) -> None:
@@ -160,7 +156,7 @@ def trial_main(config: dict[str, Any]) -> None:
     reporter: _Reporter | None = None
     try:
         cfg = preset(spec["preset"], spec["env"], **from_json(spec["overrides"]))
-        reporter = _Reporter(tune, run_dir, steps, cfg, extra)
+        reporter = _Reporter(tune, run_dir, spec, cfg, extra)
         hooks = Hooks(on_evaluation=reporter.on_evaluation, on_checkpoint=reporter.on_checkpoint)
         if checkpoint.latest(run_dir / "checkpoints") is not None:
             resume(run_dir, steps=steps, progress=False, hooks=hooks)
@@ -182,7 +178,7 @@ def trial_main(config: dict[str, Any]) -> None:
         raise SystemExit(0) from None  # the scheduler's stop, its status written: Tune's graceful exit
     except SystemExit:
         # Tune's stop (sys.exit(0) inside tune.report) outside the loop's hooks: say what happened.
-        _stopped_by_tune(run_dir, steps)
+        _stopped_by_tune(run_dir, spec)
         raise
     except RunLockedError as err:
         # Another process writes this run (a killed driver's worker not yet gone): not this trial's
@@ -233,8 +229,22 @@ def trial_main(config: dict[str, Any]) -> None:
         raise
 
 
-def _stopped_by_tune(run_dir: Path, steps: int) -> None:
+def stop_message(spec: dict[str, Any], step: int) -> str:
+    """Why Tune stopped the trial of ``spec`` at ``step``, for its status.json.
+
+    Tune stops a trial in the same way when its scheduler decides to (final: ``--resume`` leaves it)
+    and when the sweep's driver is interrupted (Ctrl-C: the driver has written INTERRUPTED_FILE first;
+    resumable). A sweep without a scheduler is never stopped early.
+    """
+    if spec.get("scheduler") and not (Path(spec["out"]) / INTERRUPTED_FILE).exists():
+        return f"stopped early by the sweep's scheduler at step {step}"
+    return f"stopped with its sweep at step {step}; `td3 sweep --resume {spec['out']}` continues it"
+
+
+def _stopped_by_tune(run_dir: Path, spec: dict[str, Any]) -> None:
     from td3.store.rundir import set_status
+
+    steps = int(spec["steps"])
 
     status = read_status(run_dir)
     if not (run_dir / "config.json").is_file() or status.get("status") == "complete":
@@ -244,4 +254,4 @@ def _stopped_by_tune(run_dir: Path, steps: int) -> None:
         set_status(run_dir, "complete", steps)  # stopped at its very end, with everything written
     else:
         step = int(status.get("step", 0))
-        set_status(run_dir, "interrupted", step, f"stopped early by the sweep's scheduler at step {step}")
+        set_status(run_dir, "interrupted", step, stop_message(spec, step))
