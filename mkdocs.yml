@@ -56,5 +56,7 @@ nav:
       - Trained policies: docs/api/policy.md
       - Evaluation: docs/api/evaluate.md
       - Export: docs/api/export.md
+      - Comparing runs: docs/api/compare.md
+      - Logging and model cards: docs/api/logging.md
       - Sweeps: docs/api/sweeps.md
       - Errors: docs/api/errors.md

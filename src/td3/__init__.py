@@ -6,7 +6,7 @@ this file for a name. Where each lives:
 
 - ``td3.agent``: ``TD3Config``, ``preset``, ``PRESETS`` (and the update, networks, replay buffers);
 - ``td3.training``: ``train``, ``resume``, ``Hooks``, ``TrainResult`` (the classic and vectorized loops);
-- ``td3.use``: ``load``, ``Policy``, ``export``;
+- ``td3.use``: ``load``, ``Policy``, ``export``, ``compare`` (the extra ``.[compare]``);
 - ``td3.sweeps``: ``sweep``, ``resume_sweep``, ``summarize``, ``Summary``;
 - ``td3.errors``: the errors td3 raises on purpose.
 """
@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 from td3.errors import (
     CheckpointError,
+    CompareError,
     ConfigError,
     EnvError,
     ExportError,
@@ -35,6 +36,7 @@ if TYPE_CHECKING:
     from td3.sweeps.summary import Summary, summarize
     from td3.training.lifecycle import Hooks, TrainResult
     from td3.training.run import resume, train
+    from td3.use.compare import compare
     from td3.use.export import export
     from td3.use.policy import Policy, load
 
@@ -49,6 +51,7 @@ _WHERE = {
     "Policy": "td3.use.policy",
     "load": "td3.use.policy",
     "export": "td3.use.export",
+    "compare": "td3.use.compare",
     "sweep": "td3.sweeps.driver",
     "resume_sweep": "td3.sweeps.driver",
     "summarize": "td3.sweeps.summary",
@@ -72,6 +75,7 @@ def __dir__() -> list[str]:
 __all__ = [
     "PRESETS",
     "CheckpointError",
+    "CompareError",
     "ConfigError",
     "EnvError",
     "ExportError",
@@ -86,6 +90,7 @@ __all__ = [
     "TD3Error",
     "TrainResult",
     "__version__",
+    "compare",
     "export",
     "load",
     "preset",

@@ -5,9 +5,9 @@ from __future__ import annotations
 import contextlib
 import os
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Annotated, NoReturn
+from typing import Annotated, Any, NoReturn
 
 import typer
 
@@ -117,6 +117,14 @@ def train(
     video: Annotated[
         bool, typer.Option(help="at the end, render one episode of the trained agent to DIR/video.mp4")
     ] = True,
+    logger: Annotated[
+        str,
+        typer.Option(
+            help="tensorboard, or wandb: TensorBoard and a copy of every scalar, the config, the curve "
+            "and the video in Weights & Biases (the extra .[wandb]; WANDB_MODE=offline: no account)"
+        ),
+    ] = "tensorboard",
+    wandb_project: Annotated[str, typer.Option(help="the W&B project of --logger wandb")] = "td3",
 ) -> None:
     """Train TD3 on ENV_ID, writing config.json, eval.csv, episodes.csv, TensorBoard and checkpoints.
 
@@ -124,10 +132,13 @@ def train(
     """
     from td3.agent.config import parse_overrides
     from td3.agent.config import preset as make_preset
+    from td3.training.lifecycle import Hooks
     from td3.training.run import resume as resume_run
     from td3.training.run import train as train_run
 
     with _user_errors():
+        mirror = _mirror(logger, wandb_project)
+        hooks = Hooks(mirrors=(mirror,)) if mirror is not None else None
         if resume is not None:
             if env_id is not None or set_ or out is not None or seeds is not None:
                 _usage_error("--resume continues a run as configured; drop ENV_ID, --set, --out and --seeds")
@@ -135,7 +146,9 @@ def train(
             if vector_run:
                 from td3.training.vector import resume as resume_run
             renders = not vector_run and _renders(_recorded_env_id(resume))
-            result = resume_run(resume, steps=steps, progress=not quiet)
+            result = _with_mirror(
+                mirror, lambda: resume_run(resume, steps=steps, progress=not quiet, hooks=hooks)
+            )
         else:
             if env_id is None:
                 _usage_error("give an ENV_ID to train on (e.g. td3 train Pendulum-v1), or --resume DIR")
@@ -149,25 +162,62 @@ def train(
             if vector_run and seeds is not None:
                 _usage_error("--seeds runs the classic loop; train playground: tasks one --seed at a time")
             if seeds is not None:
-                failed = _train_seeds(env_id, seeds, steps, preset, set_ or [], out, jobs, quiet, video)
+                logging = ["--logger", logger, "--wandb-project", wandb_project] if mirror is not None else []
+                failed = _train_seeds(
+                    env_id, seeds, steps, preset, set_ or [], out, jobs, quiet, video, logging
+                )
                 raise typer.Exit(1 if failed else 0)
-            result = train_run(
-                env_id,
-                config,
-                steps=steps if steps is not None else 1_000_000,
-                seed=seed,
-                preset_name=preset,
-                out=out,
-                progress=not quiet,
+            result = _with_mirror(
+                mirror,
+                lambda: train_run(
+                    env_id,
+                    config,
+                    steps=steps if steps is not None else 1_000_000,
+                    seed=seed,
+                    preset_name=preset,
+                    out=out,
+                    progress=not quiet,
+                    hooks=hooks,
+                ),
             )
     if result.interrupted:
+        if mirror is not None:
+            mirror.finish(exit_code=130)
         raise typer.Exit(130)
     if not quiet and result.eval_returns.size:
         typer.echo(
             f"final eval return {result.eval_returns.mean():.1f} +- {result.eval_returns.std():.1f} "
             f"over {result.eval_returns.size} episodes; run directory: {result.run_dir}"
         )
-    _finish(result.run_dir, video=video and renders, quiet=quiet)
+    try:
+        _finish(result.run_dir, video=video and renders, quiet=quiet)
+    finally:
+        if mirror is not None:
+            mirror.finish()  # with the curve and video _finish made
+
+
+LOGGERS = ("tensorboard", "wandb")
+
+
+def _mirror(logger: str, project: str) -> Any:
+    """The W&B mirror of ``--logger wandb`` (None for tensorboard); one line if the extra is missing."""
+    if logger not in LOGGERS:
+        _usage_error(f"--logger must be one of {', '.join(LOGGERS)}, got {logger!r}")
+    if logger == "tensorboard":
+        return None
+    from td3.store.wandb_log import WandbMirror
+
+    return WandbMirror(project=project)
+
+
+def _with_mirror(mirror: Any, run: Callable[[], Any]) -> Any:
+    """``run()``; where it raises, the W&B run is closed as failed before the error is reported."""
+    try:
+        return run()
+    except BaseException:
+        if mirror is not None:
+            mirror.finish(exit_code=1)
+        raise
 
 
 def _is_vector_run(run_dir: Path) -> bool:
@@ -230,6 +280,7 @@ def _train_seeds(
     jobs: int,
     quiet: bool,
     video: bool,
+    logging: list[str],
 ) -> int:
     """Start one ``td3 train`` per seed (validated here first, so bad input fails once, up front)."""
     from td3.envs.make import make_env
@@ -246,6 +297,7 @@ def _train_seeds(
         args += ["--steps", str(steps)] if steps is not None else []
         args += [x for pair in sets for x in ("--set", pair)]
         args += [] if video else ["--no-video"]
+        args += logging
         job_list.append((f"s{s}", run_dir, args))
     return run_parallel(job_list, max_procs=jobs, show=not quiet)
 

@@ -2,6 +2,7 @@
 
 CSV rows are flushed as they are written, so a run stopped at any moment leaves readable files.
 On resume, rows past the checkpoint's step are dropped (they belong to steps that will be re-run).
+Mirrors (Weights & Biases: td3.store.wandb_log) get every scalar too; they are copies, never the record.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from td3.errors import RunDirError, write_error
 from td3.store import rundir
@@ -235,15 +236,47 @@ def _guard_events(writer: Any, path: Path) -> _GuardedEvents | None:
     return guard
 
 
+class Mirror(Protocol):
+    """Another logger that gets every scalar a run logs, e.g. td3.store.wandb_log.WandbMirror.
+
+    ``start`` is called once the run directory and its config.json exist (``resume_step``: the
+    checkpoint's step on resume, else None); ``log`` with the env step and the scalars of that step.
+    Whoever made the mirror closes it. A mirror that raises is dropped with a one-line note: the run
+    directory is the record, and a mirror's failure never ends the run.
+    """
+
+    def start(self, run_dir: Path, record: dict[str, Any], resume_step: int | None) -> None:
+        """The run begins (or resumes at ``resume_step``) in ``run_dir``; ``record`` is its config.json."""
+        ...
+
+    def log(self, step: int, values: dict[str, float]) -> None:
+        """The scalars logged at env step ``step`` (NaN values already left out)."""
+        ...
+
+
+def note_mirror_failure(mirror: Mirror, err: Exception) -> None:
+    first = str(err).splitlines()[0] if str(err) else ""
+    print(
+        f"td3: note: {type(mirror).__name__} stopped ({type(err).__name__}: {first}); "
+        "the run goes on and its files are complete",
+        file=sys.stderr,
+        flush=True,
+    )
+
+
 class RunLogger:
-    """eval.csv, episodes.csv and TensorBoard scalars of one run directory.
+    """eval.csv, episodes.csv and TensorBoard scalars of one run directory, and its mirrors' copies.
 
     Every write either lands or raises WriteError; TensorBoard's, which happen in tensorboardX's
     thread, are raised at the next ``check`` (called at each evaluation and log step).
     """
 
-    def __init__(self, run_dir: Path, resume_step: int | None = None) -> None:
+    def __init__(
+        self, run_dir: Path, resume_step: int | None = None, mirrors: tuple[Mirror, ...] = ()
+    ) -> None:
         SummaryWriter = _summary_writer()  # noqa: N806 - a class
+
+        self.mirrors = list(mirrors)
 
         if resume_step is not None:
             truncate_csv(run_dir / "eval.csv", resume_step)
@@ -261,10 +294,19 @@ class RunLogger:
         if self._events is not None and self._events.error is not None:
             raise write_error(self._events.error, self._events.path)
 
+    def _mirror(self, step: int, values: dict[str, float]) -> None:
+        for mirror in list(self.mirrors):
+            try:
+                mirror.log(step, values)
+            except Exception as err:  # a copy failing: say so once, keep the run and its files going
+                self.mirrors.remove(mirror)
+                note_mirror_failure(mirror, err)
+
     def episode(self, step: int, ret: float, length: int) -> None:
         self.episodes.write(step, f"{ret:.6g}", length)
         self.tb.add_scalar("train/episode_return", ret, step)
         self.tb.add_scalar("train/episode_length", length, step)
+        self._mirror(step, {"train/episode_return": float(ret), "train/episode_length": float(length)})
 
     def evaluation(self, step: int, returns: Any, wall_s: float) -> None:
         self.check()
@@ -279,12 +321,23 @@ class RunLogger:
         )
         self.tb.add_scalar("eval/return_mean", float(returns.mean()), step)
         self.tb.add_scalar("eval/return_std", float(returns.std()), step)
+        self._mirror(
+            step,
+            {
+                "eval/return_mean": float(returns.mean()),
+                "eval/return_std": float(returns.std()),
+                "eval/return_min": float(returns.min()),
+                "eval/return_max": float(returns.max()),
+                "eval/wall_s": float(wall_s),
+            },
+        )
 
     def scalars(self, step: int, values: dict[str, float]) -> None:
         self.check()
-        for name, value in values.items():
-            if value == value:  # skip NaN (e.g. no actor update in the window)
-                self.tb.add_scalar(name, value, step)
+        kept = {name: float(value) for name, value in values.items() if value == value}  # NaN: skipped
+        for name, value in kept.items():  # (e.g. no actor update in the window)
+            self.tb.add_scalar(name, value, step)
+        self._mirror(step, kept)
 
     def close(self) -> None:
         """Close every file; the first failure (e.g. TensorBoard's last flush) is raised after all closed."""

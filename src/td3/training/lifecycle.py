@@ -35,7 +35,7 @@ from td3.agent.config import TD3Config
 from td3.agent.learners import Learner, LearnerState
 from td3.errors import CheckpointError, ConfigError, TD3Error, WriteError, write_error
 from td3.store import checkpoint, rundir
-from td3.store.logs import Progress, RunLogger
+from td3.store.logs import Mirror, Progress, RunLogger, note_mirror_failure
 from td3.use.policy import Policy
 
 EVAL_SEED_OFFSET = 100  # evaluation is seeded seed + 100, as in the authors' code
@@ -62,14 +62,17 @@ class TrainResult:
 
 @dataclass(frozen=True)
 class Hooks:
-    """Calls the loop makes to whoever drives it (a sweep trial reporting to its engine); both optional.
+    """Calls the loop makes to whoever drives it (a sweep trial reporting to its engine); all optional.
 
     ``on_evaluation(step, returns)`` runs after each evaluation is logged; ``on_checkpoint(step, folder)``
     after each checkpoint is complete on disk (at a step with both, the evaluation comes first).
+    ``mirrors``: loggers that get every scalar the run logs (td3.store.logs.Mirror, e.g. W&B's
+    td3.store.wandb_log.WandbMirror); started by the run, closed by whoever made them.
     """
 
     on_evaluation: Callable[[int, np.ndarray], None] | None = None
     on_checkpoint: Callable[[int, Path], None] | None = None
+    mirrors: tuple[Mirror, ...] = ()
 
 
 class StopRun(BaseException):  # noqa: N818 - a stop, not an error
@@ -212,7 +215,8 @@ class Lifecycle:
         try:
             if restored is not None and rundir.read_config(self.run_dir)["steps"] != steps:
                 rundir.write_json_atomic(self.run_dir / "config.json", self.record)  # --steps extended it
-            logger = RunLogger(self.run_dir, resume_step=t if restored is not None else None)
+            resume_step = t if restored is not None else None
+            logger = RunLogger(self.run_dir, resume_step, self._started_mirrors(resume_step))
             session = Session(logger, bar, stop)
             if restored is not None:
                 session.episodes_done = int(restored[1]["episodes_done"])
@@ -276,6 +280,16 @@ class Lifecycle:
         low, high = (np.asarray(spaces[k], np.float32) for k in ("action_low", "action_high"))
         state = loop.train_state(carry)
         return TrainResult(self.run_dir, loop.agent, state, t, last, low, high, bool(stop.raised))
+
+    def _started_mirrors(self, resume_step: int | None) -> tuple[Mirror, ...]:
+        started = []
+        for mirror in self.hooks.mirrors:
+            try:
+                mirror.start(self.run_dir, self.record, resume_step)
+                started.append(mirror)
+            except Exception as err:  # e.g. W&B online without a login: the run goes on without it
+                note_mirror_failure(mirror, err)
+        return tuple(started)
 
     def _save(self, carry: Any, step: int, elapsed: float, episodes: int) -> None:
         groups, meta = self.loop.save_groups(carry)
