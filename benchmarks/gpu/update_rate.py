@@ -17,18 +17,13 @@ import argparse
 import json
 import statistics
 import sys
-import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-
-def timed(fn: Callable[[], Any]) -> float:
-    t0 = time.perf_counter()
-    fn()
-    return time.perf_counter() - t0
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: update_clock
+from update_clock import UpdateClock, random_batch, timed  # noqa: E402
 
 
 def bench_case(
@@ -37,46 +32,17 @@ def bench_case(
     import jax
 
     from td3.agent.config import TD3Config
-    from td3.agent.update import TD3, Batch
+    from td3.agent.update import TD3
 
     config = TD3Config(hidden_sizes=(256, 256), batch_size=batch, policy_delay=2, matmul_dtype=dtype)
     agent = TD3(config, obs_dim, act_dim)
-    rng = np.random.default_rng(0)
-    f32 = np.float32
-    data = jax.device_put(
-        Batch(
-            obs=rng.standard_normal((batch, obs_dim)).astype(f32),
-            action=rng.uniform(-1, 1, (batch, act_dim)).astype(f32),
-            reward=rng.standard_normal(batch).astype(f32),
-            next_obs=rng.standard_normal((batch, obs_dim)).astype(f32),
-            terminated=(rng.random(batch) < 0.01).astype(f32),
-        )
-    )
-    update = jax.jit(agent.update, donate_argnums=0)
-
-    def scan_fn(state: Any, b: Batch) -> Any:
-        return jax.lax.scan(lambda s, _: (agent.update(s, b)[0], None), state, None, length=scan_len)[0]
-
-    scan = jax.jit(scan_fn, donate_argnums=0)
-    box = {"state": agent.init(jax.random.PRNGKey(0))}
-
-    def loop(n: int) -> None:
-        state = box["state"]
-        for _ in range(n):
-            state, _ = update(state, data)
-        box["state"] = jax.block_until_ready(state)
-
-    def scanned(n_calls: int) -> None:
-        state = box["state"]
-        for _ in range(n_calls):
-            state = scan(state, data)
-        box["state"] = jax.block_until_ready(state)
-
-    compile_s = timed(lambda: loop(1)) + timed(lambda: scanned(1))
-    n = max(5, int(20 * seconds / max(timed(lambda: loop(20)), 1e-9)))  # about `seconds` a timing
-    calls = max(1, int(seconds / max(timed(lambda: scanned(2)) / 2, 1e-9)))
-    loop_t = statistics.median(timed(lambda: loop(n)) for _ in range(3))
-    scan_t = statistics.median(timed(lambda: scanned(calls)) for _ in range(3))
+    data = jax.device_put(random_batch(np.random.default_rng(0), batch, obs_dim, act_dim))
+    clock = UpdateClock(agent, scan_len, stacked=False)  # one batch: scan_len stacked 32768-row ones are GBs
+    compile_s = timed(lambda: clock.loop(data, 1)) + timed(lambda: clock.scanned(data, 1))
+    n = max(5, int(20 * seconds / max(timed(lambda: clock.loop(data, 20)), 1e-9)))  # about `seconds` a timing
+    calls = max(1, int(seconds / max(timed(lambda: clock.scanned(data, 2)) / 2, 1e-9)))
+    loop_t = statistics.median(timed(lambda: clock.loop(data, n)) for _ in range(3))
+    scan_t = statistics.median(timed(lambda: clock.scanned(data, calls)) for _ in range(3))
     return {
         "batch_size": batch,
         "matmul_dtype": dtype,

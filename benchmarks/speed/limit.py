@@ -12,6 +12,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from update_clock import UpdateClock, random_batch, timed
 
 from .settings import BATCH, HIDDEN, POLICY_DELAY
 
@@ -38,12 +39,7 @@ def bench_env_alone(env_id: str, steps: int) -> dict[str, float]:
 
 
 def _timed(fn: Callable[[], Any], repeats: int = 3) -> list[float]:
-    out = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t0)
-    return out
+    return [timed(fn) for _ in range(repeats)]
 
 
 def bench_update(
@@ -53,54 +49,24 @@ def bench_update(
     import jax
 
     import td3
-    from td3.agent.update import TD3, Batch
+    from td3.agent.update import TD3
 
     config = td3.TD3Config(
         hidden_sizes=HIDDEN, batch_size=BATCH, policy_delay=POLICY_DELAY, matmul_dtype=dtype
     )
     agent = TD3(config, obs_dim, act_dim)
     rng = np.random.default_rng(0)
-
-    def random_batch(lead: tuple[int, ...] = ()) -> Batch:
-        f32 = np.float32
-        return Batch(
-            obs=rng.standard_normal((*lead, BATCH, obs_dim)).astype(f32),
-            action=rng.uniform(-1, 1, (*lead, BATCH, act_dim)).astype(f32),
-            reward=rng.standard_normal((*lead, BATCH)).astype(f32),
-            next_obs=rng.standard_normal((*lead, BATCH, obs_dim)).astype(f32),
-            terminated=(rng.random((*lead, BATCH)) < 0.01).astype(f32),
-        )
-
-    host = random_batch()
+    host = random_batch(rng, BATCH, obs_dim, act_dim)
     device = jax.device_put(host)
-    stacked = jax.device_put(random_batch((scan_len,)))
-    update = jax.jit(agent.update, donate_argnums=0)
-
-    def scan_fn(state: Any, batches: Batch) -> Any:
-        return jax.lax.scan(lambda s, b: (agent.update(s, b)[0], None), state, batches)[0]
-
-    scan = jax.jit(scan_fn, donate_argnums=0)
-    box = {"state": agent.init(jax.random.PRNGKey(0))}
-
-    def loop(batch: Any, n: int) -> None:
-        state = box["state"]
-        for _ in range(n):
-            state, _ = update(state, batch)
-        box["state"] = jax.block_until_ready(state)
-
-    def scanned(n_calls: int) -> None:
-        state = box["state"]
-        for _ in range(n_calls):
-            state = scan(state, stacked)
-        box["state"] = jax.block_until_ready(state)
-
-    loop(device, 20)  # compile and warm up
-    loop(host, 20)
-    scanned(2)
+    stacked = jax.device_put(random_batch(rng, BATCH, obs_dim, act_dim, (scan_len,)))
+    clock = UpdateClock(agent, scan_len, stacked=True)
+    clock.loop(device, 20)  # compile and warm up
+    clock.loop(host, 20)
+    clock.scanned(stacked, 2)
     calls = max(1, n_updates // scan_len)
-    dev_t = statistics.median(_timed(lambda: loop(device, n_updates)))
-    host_t = statistics.median(_timed(lambda: loop(host, n_updates)))
-    scan_t = statistics.median(_timed(lambda: scanned(calls)))
+    dev_t = statistics.median(_timed(lambda: clock.loop(device, n_updates)))
+    host_t = statistics.median(_timed(lambda: clock.loop(host, n_updates)))
+    scan_t = statistics.median(_timed(lambda: clock.scanned(stacked, calls)))
     return {
         "updates_per_s": n_updates / dev_t,
         "host_batch_updates_per_s": n_updates / host_t,
