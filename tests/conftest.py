@@ -55,6 +55,7 @@ def pytest_unconfigure(config: pytest.Config) -> None:
         shutil.rmtree(folder, ignore_errors=True)
 
 
+@pytest.hookimpl(optionalhook=True)  # pytest-xdist's hook: this conftest loads without it too
 def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
     """``-n auto`` (pyproject's addopts): one worker per core this process may use, at most 4 (each
     worker holds its own JAX, ~0.5 GB, and several tests start processes of their own)."""

@@ -170,5 +170,6 @@ echo "prepare: the complete-set check took $((SECONDS - start)) s"
 if [ -n "${TD3_GPU_TESTS:-}" ]; then
   "$py" -m pip install -q --disable-pip-version-check pytest
   # shellcheck disable=SC2086  # a list of test files
-  "$py" -m pytest -x -p no:cacheprovider $TD3_GPU_TESTS
+  # -o addopts=-q: the image's pytest, one process (pyproject's -n auto needs pytest-xdist)
+  "$py" -m pytest -x -p no:cacheprovider -o addopts=-q $TD3_GPU_TESTS
 fi
