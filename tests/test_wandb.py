@@ -15,6 +15,7 @@ import os
 import struct
 import subprocess
 import sys
+import time
 import zlib
 from pathlib import Path
 from typing import Any
@@ -71,12 +72,28 @@ def offline_runs(run_dir: Path) -> list[Path]:
     return sorted(run_dir.glob("wandb/offline-run-*/run-*.wandb"))
 
 
+def complete_records(wandb_file: Path, wait_s: float = 120.0) -> list[Any]:
+    """The records once the file ends with the run's exit record. wandb's own process writes the file,
+    and may still be writing it when ``finish()`` has returned (seen in CI under load: the media's
+    history record not yet there)."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            found = records(wandb_file)
+        except (AssertionError, struct.error):  # a record half written: its CRC does not match yet
+            found = []
+        if found and found[-1].WhichOneof("record_type") == "exit":
+            return found
+        assert time.monotonic() < deadline, f"{wandb_file} has no exit record after {wait_s} s"
+        time.sleep(0.2)
+
+
 def read_offline(wandb_file: Path) -> dict[str, Any]:
     """The run's config (from its run record), its history rows and its summary, decoded from JSON."""
     config: dict[str, Any] = {}
     history: list[dict[str, Any]] = []
     summary: dict[str, Any] = {}
-    for r in records(wandb_file):
+    for r in complete_records(wandb_file):
         kind = r.WhichOneof("record_type")
         if kind == "run":
             config.update({_key(i): json.loads(i.value_json) for i in r.run.config.update})
