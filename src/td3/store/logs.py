@@ -306,7 +306,8 @@ class RunLogger:
         self.episodes.write(step, f"{ret:.6g}", length)
         self.tb.add_scalar("train/episode_return", ret, step)
         self.tb.add_scalar("train/episode_length", length, step)
-        self._mirror(step, {"train/episode_return": float(ret), "train/episode_length": float(length)})
+        if self.mirrors:  # every episode: no dict to build where nothing mirrors
+            self._mirror(step, {"train/episode_return": float(ret), "train/episode_length": float(length)})
 
     def evaluation(self, step: int, returns: Any, wall_s: float) -> None:
         self.check()
