@@ -262,7 +262,7 @@ def test_the_summary_says_where_each_unfinished_trial_stands(tmp_path: Path) -> 
     assert lines[-6:] == [
         "5 trial(s) not finished: td3 sweep --resume DIR continues them",
         "  Pendulum-v1 fujimoto s0: stopped at step 600 (its process is gone); resumes from step 500",
-        "  Pendulum-v1 fujimoto s1: running at step 700; starts over",  # its writer: this process
+        "  Pendulum-v1 fujimoto s1: running at step 700; no checkpoint: starts over",  # writer: this process
         "  Pendulum-v1 fujimoto s2: interrupted at step 400; resumes from step 300",
         "  Pendulum-v1 fujimoto s3: not started",
         "  Pendulum-v1 fujimoto s4: running at step 800; resumes from step 750",  # written on another host

@@ -174,7 +174,7 @@ def _where(run_dir: Path, status: dict[str, Any]) -> str:
     return (
         at
         + (" (its process is gone)" if gone else "")
-        + ("; starts over" if resume is None else f"; resumes from step {resume}")
+        + ("; no checkpoint: starts over" if resume is None else f"; resumes from step {resume}")
     )
 
 
