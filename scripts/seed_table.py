@@ -16,8 +16,9 @@ early run and a longer later one) counts once, by its longest run. Per group, fr
 Runs of the td7 preset get a table of their own below (the TD7 issue's): per task, each seed's
 evaluation return at 300k and the mean with its interval, td3's TD3 (fujimoto) runs of the task at 300k,
 TD7's paper at 300k (Gym v4 there), and per seed the env step and wall-clock time of the first evaluation
-at or above the issue's goal (Ant 3000, Humanoid 5000), for td7 and for TD3. The published numbers come
-from td3.use.published.
+at or above the issue's goal (Ant 3000, Humanoid 5000), for td7 and for TD3. A td7 setting with changed
+fields (bfloat16 matmuls, an ablation) gets rows of its own, its env followed by the setting. The
+published numbers come from td3.use.published.
 
 Below the first table, issue 15's bfloat16 rule, fixed before the runs: on Ant-v5 and on HalfCheetah-v5, the
 "last 5 <= 500k" mean over seeds 0-2 with bfloat16 matmuls against float32's; if on both tasks the
@@ -256,8 +257,8 @@ def td7_table(found: dict[tuple[str, str], list[Run]]) -> str:
     ]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for (env, setting), runs in found.items():
-        if setting != "td7":
-            continue
+        if not setting.startswith("td7"):
+            continue  # td7 itself, and td7 with changed fields (bfloat16, an ablation) as rows of their own
         task = task_name(env)
         td7 = [_value_at(r, TD7_STEP) for r in runs]
         td3_runs = found.get((env, "fujimoto"), [])
@@ -269,7 +270,7 @@ def td7_table(found: dict[tuple[str, str], list[Run]]) -> str:
             "| "
             + " | ".join(
                 [
-                    env,
+                    env if setting == "td7" else f"{env} ({setting})",
                     _per_seed(runs, td7),
                     _fmt(td7),
                     _fmt(td3),

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from run_files import write_run
 
+from td3.agent.config import preset
 from td3.use.compare import TABLE1
 from td3.use.published import TD3_TABLE1, task_name
 
@@ -45,6 +46,10 @@ def test_the_seed_table_and_the_td7_table_by_hand(tmp_path: Path) -> None:
         write_run(
             tmp_path / "td7", f"s{seed}", seed, [0, 150_000, 300_000], returns, preset="td7", wall_s=walls
         )
+    bf16 = {**preset("td7", "Ant-v5").to_dict(), "matmul_dtype": "bfloat16", "checkpoint_every": 25_000}
+    write_run(
+        tmp_path / "td7-bf16", "s0", 0, [0, 150_000, 300_000], [900, 2900, 4800], preset="td7", config=bf16
+    )
     for seed, final in enumerate([-3.88, -4.12]):
         write_run(tmp_path / "reacher", f"s{seed}", seed, [0, 1_000_000], [-40.0, final], env="Reacher-v5")
     rows = _table(tmp_path)
@@ -76,6 +81,13 @@ def test_the_seed_table_and_the_td7_table_by_hand(tmp_path: Path) -> None:
     # Ant's goal is 3000: td7 s0 at 150k after 900 s, s1 at 300k after 1800 s; TD3's wall_s is step / 10
     assert td7["first eval >= goal, td7: step / wall"] == "3000: s0 150k / 15 min, s1 300k / 30 min"
     assert td7["TD3: step / wall"] == "s0 500k / 833 min, s1 500k / 833 min, s2 1000k / 1667 min"
+    # the bfloat16 seed is a setting of its own (checkpoint_every is bookkeeping, not in its name),
+    # beside the same TD3 and paper numbers; it reaches 3000 first at 300k, whose wall_s is 30000 s
+    bf16_row = rows[("Ant-v5 (td7, matmul_dtype=bfloat16)", "td7 300k per seed")]
+    assert bf16_row["td7 300k per seed"] == "s0 4800"
+    assert bf16_row["td7 300k mean [95% CI]"] == "4800 (1 seed)"
+    assert bf16_row["TD3 (fujimoto) 300k mean [95% CI]"] == "1500 [258, 2742] (n=3)"
+    assert bf16_row["first eval >= goal, td7: step / wall"] == "3000: s0 300k / 500 min"
 
 
 def test_one_copy_of_table_1() -> None:
