@@ -1,16 +1,50 @@
 """A run directory written before the package moved into subpackages (tests/fixtures/old_run, made by
-make_old_run.py on that code): today's code loads it, evaluates it and resumes it exactly."""
+make_old_run.py on that code): today's code loads it, evaluates it and resumes it exactly.
+
+"Exactly" is per kind of CPU: XLA compiles for the host's vector instructions, and a float32 sum taken in
+another order rounds differently. The fixture was made on a CPU with AVX-512, where the old code's
+uninterrupted run is the reference (its resume was exact). On a CPU with AVX2 and no AVX-512 the same
+checkpoint resumed by the old code (commit 69369f6) gives one evaluation's std a different last digit
+(71.6825 against 71.6824), so there the reference is that resume, made on such a CPU
+(``avx2/resumed_*.csv``). On any other CPU the rows are compared to 1e-4."""
 
 import csv
 import shutil
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 import td3
 from td3.use.evaluate import evaluate_run
 
 FIXTURE = Path(__file__).parent / "fixtures" / "old_run"
+
+
+def _cpu_flags() -> set[str]:
+    """The x86 feature flags of Linux's /proc/cpuinfo (empty where there is none)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text(errors="replace")
+    except OSError:
+        return set()
+    return next(
+        (set(line.split(":", 1)[1].split()) for line in text.splitlines() if line.startswith("flags")), set()
+    )
+
+
+def _reference() -> tuple[Path, Path, bool]:
+    """eval.csv and episodes.csv that the resumed run must give on this CPU, and whether bit for bit."""
+    flags = _cpu_flags()
+    if "avx512f" in flags:
+        return FIXTURE / "uninterrupted_eval.csv", FIXTURE / "uninterrupted_episodes.csv", True
+    if "avx2" in flags:
+        return FIXTURE / "avx2" / "resumed_eval.csv", FIXTURE / "avx2" / "resumed_episodes.csv", True
+    return FIXTURE / "uninterrupted_eval.csv", FIXTURE / "uninterrupted_episodes.csv", False
+
+
+def _rows(path: Path) -> list[list[str]]:
+    with open(path, newline="") as f:
+        return list(csv.reader(f))
 
 
 def _without_wall(path: Path) -> list[list[str]]:
@@ -25,8 +59,17 @@ def test_the_old_run_resumed_to_2n_gives_the_old_codes_uninterrupted_files(tmp_p
     shutil.copytree(FIXTURE / "run", run)
     result = td3.resume(run, progress=False)
     assert result.steps == 1000 and not result.interrupted
-    assert _without_wall(run / "eval.csv") == _without_wall(FIXTURE / "uninterrupted_eval.csv")
-    assert (run / "episodes.csv").read_text() == (FIXTURE / "uninterrupted_episodes.csv").read_text()
+    eval_ref, episodes_ref, exact = _reference()
+    if exact:
+        assert _without_wall(run / "eval.csv") == _without_wall(eval_ref)
+        assert (run / "episodes.csv").read_text() == episodes_ref.read_text()
+        return
+    for got, want in (
+        (_without_wall(run / "eval.csv"), _without_wall(eval_ref)),
+        (_rows(run / "episodes.csv"), _rows(episodes_ref)),
+    ):
+        assert got[0] == want[0] and len(got) == len(want)
+        assert np.asarray(got[1:], float) == pytest.approx(np.asarray(want[1:], float), rel=1e-4)
 
 
 def test_the_old_run_loads_and_evaluates_without_being_changed(tmp_path) -> None:
