@@ -1,6 +1,7 @@
 """The bfloat16 matmul switch: inputs rounded to 8 mantissa bits, sums in float32, both directions."""
 
 import json
+import platform
 import re
 from pathlib import Path
 
@@ -79,18 +80,15 @@ def test_bfloat16_update_tracks_float32_and_repeats_bit_for_bit() -> None:
     np.testing.assert_allclose(b, a, atol=2e-3)
 
 
-def _cpu_has_bfloat16_matmul() -> bool:
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
-    return jax.default_backend() == "cpu" and ("avx512_bf16" in flags or "amx_bf16" in flags)
-
-
-@pytest.mark.skipif(not _cpu_has_bfloat16_matmul(), reason="needs a CPU with bfloat16 matmul instructions")
+@pytest.mark.skipif(
+    jax.default_backend() != "cpu" or platform.machine().lower() not in ("x86_64", "amd64"),
+    reason="reads the HLO that XLA compiles for an x86-64 CPU",
+)
 def test_every_bfloat16_matmul_of_the_update_multiplies_bfloat16() -> None:
     # XLA silently multiplies a bfloat16 dot in float32 when its operands are not laid out as its
     # fast kernels want (e.g. a transposed view): the rounding still happens, only the speed is lost.
+    # The compiled dots take bfloat16 operands on x86-64 CPUs with bfloat16 matmul instructions
+    # (AVX-512 BF16, AMX) and without them (AVX2), so the check runs on both.
     agent = TD3(TD3Config(hidden_sizes=(256, 256), matmul_dtype="bfloat16"), obs_dim=17, act_dim=6)
     state = agent.init(jax.random.PRNGKey(0))
     zeros = np.zeros((256, 17), np.float32)
