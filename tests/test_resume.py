@@ -223,3 +223,88 @@ def test_an_episode_return_does_not_depend_on_how_many_are_asked(finished_run) -
     one, _, _ = evaluate_run(finished_run, episodes=1, seed=50)
     three, _, _ = evaluate_run(finished_run, episodes=3, seed=50)
     assert one[0] == three[0]
+
+
+# -- where each part of a run ran: sessions.jsonl and the setup in each checkpoint -----------------------
+
+
+def _sessions(run: Path) -> list[dict]:
+    return [json.loads(line) for line in (run / "sessions.jsonl").read_text().splitlines()]
+
+
+def test_each_start_and_resume_is_a_session_line_and_each_checkpoint_names_its_setup(
+    tmp_path, capsys
+) -> None:
+    from td3.store import rundir
+
+    run = tmp_path / "run"
+    td3.train("Pendulum-v1", tiny(), steps=500, seed=2, out=run, progress=False)
+    td3.resume(run, steps=1000, progress=True)
+    assert "another setup" not in capsys.readouterr().out  # the same process, the same setup
+    here = rundir.setup()
+    lines = _sessions(run)
+    assert [(s["event"], s["step"]) for s in lines] == [("start", 0), ("resume", 500)]
+    assert all({k: s[k] for k in ("versions", "cpu", "cores")} == here for s in lines)
+    assert all("changes" not in s for s in lines)
+    assert json.loads((run / "checkpoints" / "step_000001000" / "meta.json").read_text())["setup"] == here
+
+
+def test_a_resume_on_another_setup_says_what_changed(tmp_path, capsys) -> None:
+    """A checkpoint computed with other CPU features, another jaxlib and other cores: the resume goes on
+    (exactly as this setup computes) and says so in one note and in its session line."""
+    from td3.store import rundir
+
+    run = tmp_path / "run"
+    td3.train("Pendulum-v1", tiny(), steps=500, seed=2, out=run, progress=False)
+    meta_file = run / "checkpoints" / "step_000000500" / "meta.json"
+    meta = json.loads(meta_file.read_text())
+    here = meta["setup"]
+    features = sorted({*here["cpu"]["features"], "amx_tile"} - {"avx2"})
+    meta["setup"] = {
+        "versions": {**here["versions"], "jaxlib": "0.0.1"},
+        "cpu": {"machine": here["cpu"]["machine"], "features": features},
+        "cores": here["cores"] + 3,
+    }
+    meta_file.write_text(json.dumps(meta))
+    td3.resume(run, steps=700, progress=True)
+    out = capsys.readouterr().out
+    jaxlib = rundir.versions()["jaxlib"]
+    gone = ["-amx_tile"] if "amx_tile" not in here["cpu"]["features"] else []
+    came = ["+avx2"] if "avx2" in here["cpu"]["features"] else []
+    want = [
+        f"jaxlib 0.0.1 -> {jaxlib}",
+        f"CPU features {', '.join(gone + came)}",
+        f"cores {here['cores'] + 3} -> {here['cores']}",
+    ]
+    assert _sessions(run)[-1]["changes"] == want
+    assert f"note: this run's last session had another setup ({'; '.join(want)})" in " ".join(out.split())
+    assert json.loads((run / "status.json").read_text())["status"] == "complete"
+
+
+def test_a_torn_session_line_is_passed_over_and_ended(tmp_path) -> None:
+    """A kill mid-append leaves half a line: the next resume compares with the last whole line (here: an
+    old checkpoint without a setup) and starts its own line on a line of its own."""
+    run = tmp_path / "run"
+    td3.train("Pendulum-v1", tiny(), steps=500, seed=2, out=run, progress=False)
+    meta_file = run / "checkpoints" / "step_000000500" / "meta.json"
+    meta = json.loads(meta_file.read_text())
+    del meta["setup"]  # as the checkpoints written before sessions.jsonl existed
+    meta_file.write_text(json.dumps(meta))
+    with open(run / "sessions.jsonl", "a") as f:
+        f.write('{"event": "resume", "step": 500, "cores": 99')  # torn
+    td3.resume(run, steps=700, progress=False)
+    text = (run / "sessions.jsonl").read_text()
+    assert text.count("\n") == 3 and text.endswith("\n")
+    lines = text.splitlines()
+    assert json.loads(lines[-1])["event"] == "resume" and "changes" not in json.loads(lines[-1])
+    with pytest.raises(ValueError):
+        json.loads(lines[1])  # the torn line stays as it was, on its own
+
+
+def test_cpu_features_are_read_from_the_flags_or_features_line() -> None:
+    from td3.store.rundir import cpu_features
+
+    x86 = "processor\t: 0\nflags\t\t: fpu sse2 avx avx2 fma avx512f avx512_bf16 amx_tile ht\n"
+    assert cpu_features(x86) == ["amx_tile", "avx", "avx2", "avx512_bf16", "avx512f", "fma"]
+    assert cpu_features("processor\t: 0\nFeatures\t: fp asimd sve bf16 crc32\n") == ["asimd", "bf16", "sve"]
+    assert cpu_features("no such line") == []

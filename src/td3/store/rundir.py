@@ -67,6 +67,136 @@ def versions() -> dict[str, str]:
     return out
 
 
+SESSIONS_FILE = "sessions.jsonl"
+_SESSIONS_TAIL = 64 << 10  # bytes read from the end of sessions.jsonl: its last lines, however long it grew
+# The CPU features XLA's compiled code may differ by (the vector width of its sums, bf16 and int8 units),
+# as Linux's /proc/cpuinfo names them: the "flags" line on x86, the "Features" line on ARM.
+_ARITHMETIC_FLAGS = frozenset(
+    "avx avx2 fma avx512f avx512dq avx512bw avx512vl avx512_bf16 avx512_fp16 avx512_vnni avx_vnni "
+    "amx_tile amx_bf16 amx_int8 asimd sve sve2 bf16 i8mm".split()
+)
+
+
+def cpu_features(cpuinfo: str | None = None) -> list[str]:
+    """The arithmetic-relevant features of this CPU (``_ARITHMETIC_FLAGS``), sorted; [] where unknown."""
+    if cpuinfo is None:
+        try:
+            with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+                cpuinfo = f.read(1 << 20)
+        except OSError:
+            return []
+    for line in cpuinfo.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() in ("flags", "Features"):
+            return sorted(_ARITHMETIC_FLAGS.intersection(value.split()))
+    return []
+
+
+def setup() -> dict[str, Any]:
+    """What a run's numbers depend on besides its config and seed: package versions, the CPU's
+    architecture and vector features, and how many cores the process may use (XLA's CPU code depends on
+    each of them, so the same run gives the same bits only where all three are the same)."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return {
+        "versions": versions(),
+        "cpu": {"machine": platform.machine(), "features": cpu_features()},
+        "cores": cores,
+    }
+
+
+def _brief(value: Any) -> str:
+    """A value read from a file, as at most 40 characters (a file from someone else may hold anything)."""
+    text = str(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def setup_changes(before: dict[str, Any], now: dict[str, Any]) -> list[str]:
+    """What differs between two ``setup()`` records, one phrase each ("cores 2 -> 1"); unknowns skipped."""
+    changes = []
+    old_versions, new_versions = before.get("versions"), now.get("versions")
+    if isinstance(old_versions, dict) and isinstance(new_versions, dict):
+        for pkg, version in new_versions.items():
+            if pkg in old_versions and old_versions[pkg] != version:
+                changes.append(f"{pkg} {_brief(old_versions[pkg])} -> {version}")
+    old_cpu, new_cpu = before.get("cpu"), now.get("cpu")
+    if isinstance(old_cpu, dict) and isinstance(new_cpu, dict):
+        if old_cpu.get("machine") != new_cpu.get("machine"):
+            changes.append(f"CPU {_brief(old_cpu.get('machine'))} -> {new_cpu.get('machine')}")
+        elif isinstance(old_cpu.get("features"), list) and old_cpu["features"] != new_cpu.get("features"):
+            gone = sorted(set(map(_brief, old_cpu["features"])) - set(new_cpu["features"]))
+            new = sorted(set(new_cpu["features"]) - set(map(_brief, old_cpu["features"])))
+            what = ", ".join([*(f"-{f}" for f in gone), *(f"+{f}" for f in new)])
+            changes.append(f"CPU features {what}")
+    if isinstance(before.get("cores"), int) and before["cores"] != now.get("cores"):
+        changes.append(f"cores {before['cores']} -> {now.get('cores')}")
+    return changes
+
+
+def last_session(path: Path) -> dict[str, Any] | None:
+    """The last complete, valid line of the run's sessions.jsonl; None where there is none (a run made
+    before the file existed, or a file that is not td3's)."""
+    try:
+        fd = os.open(path / SESSIONS_FILE, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+    except OSError:
+        return None
+    with os.fdopen(fd, "rb", buffering=0) as f:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            return None
+        size = os.fstat(fd).st_size
+        f.seek(max(0, size - _SESSIONS_TAIL))
+        tail = f.read(_SESSIONS_TAIL)
+    for line in reversed(tail.split(b"\n")):
+        try:
+            entry = json.loads(line)
+        except (ValueError, RecursionError):
+            continue  # a torn last line (a kill mid-write), or the cut first line of the tail
+        if isinstance(entry, dict):
+            return entry
+    return None
+
+
+def record_session(path: Path, event: str, step: int, written_by: dict[str, Any] | None = None) -> list[str]:
+    """Append this process's start ("start") or resume ("resume", from checkpoint ``step``) to the run's
+    sessions.jsonl, with its ``setup()``; returns what differs from the setup that computed the
+    checkpoint (``written_by``, its meta.json's; else the run's last session, where known).
+
+    One JSON line per session, appended and fsynced: the run's own history of where each part of it ran.
+    """
+    now = setup()
+    before = None
+    if event == "resume":
+        before = written_by if isinstance(written_by, dict) else last_session(path)
+    changes = setup_changes(before, now) if before is not None else []
+    entry = {
+        "event": event,
+        "step": step,
+        "time": dt.datetime.now().isoformat(timespec="seconds"),
+        **now,
+        **({"changes": changes} if changes else {}),
+    }
+    try:
+        fd = os.open(path / SESSIONS_FILE, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        with os.fdopen(fd, "ab", buffering=0) as f:
+            if not stat.S_ISREG(os.fstat(fd).st_mode):
+                raise RunDirError(
+                    f"{path / SESSIONS_FILE} is not a regular file; td3 writes only regular files there"
+                )
+            # a line torn by an earlier kill is ended first, so this one parses on its own
+            if os.fstat(fd).st_size and not _ends_in_newline(path / SESSIONS_FILE):
+                f.write(b"\n")
+            f.write((json.dumps(entry) + "\n").encode())
+            os.fsync(fd)
+    except OSError as err:
+        raise write_error(err, path / SESSIONS_FILE) from None
+    return changes
+
+
+def _ends_in_newline(file: Path) -> bool:
+    with open(file, "rb") as f:
+        f.seek(-1, os.SEEK_END)
+        return f.read(1) == b"\n"
+
+
 def create(path: Path, record: dict[str, Any]) -> None:
     """Make a new run directory holding config.json; refuse one that already holds anything.
 

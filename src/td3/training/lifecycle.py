@@ -3,7 +3,9 @@
 What this module owns, once for all loops:
 
 - the run directory's lock, ``config.json`` on a fresh start or an extended ``--steps``, ``status.json``
-  (``running`` at each log point, then ``complete``, ``interrupted`` or ``failed`` with a one-line reason);
+  (``running`` at each log point, then ``complete``, ``interrupted`` or ``failed`` with a one-line reason),
+  and a line in ``sessions.jsonl`` for each start and resume (package versions, CPU, cores; a resume on
+  another setup says what changed);
 - SIGINT/SIGTERM turned into a flag: the loop stops at its next step boundary, a checkpoint is written,
   and the run ends ``interrupted`` (a second Ctrl-C stops at once);
 - the logger (CSV, TensorBoard) and the progress bar, opened and closed whatever happens;
@@ -201,6 +203,7 @@ class Lifecycle:
     def __init__(self, run_dir: Path, record: dict[str, Any], loop: Loop, hooks: Hooks | None) -> None:
         self.run_dir, self.record, self.loop = run_dir, record, loop
         self.hooks = hooks or Hooks()
+        self._setup: dict[str, Any] = {}  # rundir.setup() of this process, in each checkpoint it writes
 
     def run(self, steps: int, restored: tuple[dict, dict] | None, show: bool) -> TrainResult:
         """Train to ``steps`` env steps from scratch (``restored`` None) or from a loaded checkpoint."""
@@ -215,12 +218,23 @@ class Lifecycle:
         try:
             if restored is not None and rundir.read_config(self.run_dir)["steps"] != steps:
                 rundir.write_json_atomic(self.run_dir / "config.json", self.record)  # --steps extended it
+            # First, before the logs are cut back to the checkpoint: a disk that cannot take this line
+            # stops the resume with nothing changed.
+            event, written_by = ("start", None) if restored is None else ("resume", restored[1].get("setup"))
+            changes = rundir.record_session(self.run_dir, event, t, written_by)
+            self._setup = rundir.setup()
             resume_step = t if restored is not None else None
             logger = RunLogger(self.run_dir, resume_step, self._started_mirrors(resume_step))
             session = Session(logger, bar, stop)
             if restored is not None:
                 session.episodes_done = int(restored[1]["episodes_done"])
             bar.message(f"run directory: {self.run_dir}")
+            if changes:
+                bar.message(
+                    f"note: this run's last session had another setup ({'; '.join(changes)}): it goes on "
+                    "exactly from its checkpoint as this setup computes, but not bit for bit as it would "
+                    "have gone on there (docs/checkpoints.md)"
+                )
             if config.start_steps >= steps > t:
                 bar.message(
                     f"note: start_steps ({config.start_steps}) >= steps ({steps}): this run only "
@@ -293,7 +307,7 @@ class Lifecycle:
 
     def _save(self, carry: Any, step: int, elapsed: float, episodes: int) -> None:
         groups, meta = self.loop.save_groups(carry)
-        meta = {**meta, "elapsed_s": elapsed, "episodes_done": episodes}
+        meta = {**meta, "elapsed_s": elapsed, "episodes_done": episodes, "setup": self._setup}
         folder = checkpoint.save(self.run_dir / "checkpoints", step, groups, meta)
         if self.hooks.on_checkpoint is not None:
             self.hooks.on_checkpoint(step, folder)
