@@ -277,7 +277,9 @@ def test_a_resume_on_another_setup_says_what_changed(tmp_path, capsys) -> None:
         f"cores {here['cores'] + 3} -> {here['cores']}",
     ]
     assert _sessions(run)[-1]["changes"] == want
-    assert f"note: this run's last session had another setup ({'; '.join(want)})" in " ".join(out.split())
+    assert f"note: this run's checkpoint was computed on another setup ({'; '.join(want)})" in " ".join(
+        out.split()
+    )
     assert json.loads((run / "status.json").read_text())["status"] == "complete"
 
 

@@ -231,9 +231,9 @@ class Lifecycle:
             bar.message(f"run directory: {self.run_dir}")
             if changes:
                 bar.message(
-                    f"note: this run's last session had another setup ({'; '.join(changes)}): it goes on "
-                    "exactly from its checkpoint as this setup computes, but not bit for bit as it would "
-                    "have gone on there (docs/checkpoints.md)"
+                    f"note: this run's checkpoint was computed on another setup ({'; '.join(changes)}): "
+                    "it goes on exactly from the checkpoint as this setup computes, but not bit for bit "
+                    "as it would have gone on there (docs/checkpoints.md)"
                 )
             if config.start_steps >= steps > t:
                 bar.message(
