@@ -16,25 +16,15 @@ import numpy as np
 import pytest
 
 import td3
+from td3.store.rundir import cpu_features
 from td3.use.evaluate import evaluate_run
 
 FIXTURE = Path(__file__).parent / "fixtures" / "old_run"
 
 
-def _cpu_flags() -> set[str]:
-    """The x86 feature flags of Linux's /proc/cpuinfo (empty where there is none)."""
-    try:
-        text = Path("/proc/cpuinfo").read_text(errors="replace")
-    except OSError:
-        return set()
-    return next(
-        (set(line.split(":", 1)[1].split()) for line in text.splitlines() if line.startswith("flags")), set()
-    )
-
-
 def _reference() -> tuple[Path, Path, bool]:
     """eval.csv and episodes.csv that the resumed run must give on this CPU, and whether bit for bit."""
-    flags = _cpu_flags()
+    flags = set(cpu_features())
     if "avx512f" in flags:
         return FIXTURE / "uninterrupted_eval.csv", FIXTURE / "uninterrupted_episodes.csv", True
     if "avx2" in flags:

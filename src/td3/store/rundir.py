@@ -155,14 +155,15 @@ def last_session(path: Path) -> dict[str, Any] | None:
     return None
 
 
-def record_session(path: Path, event: str, step: int, written_by: dict[str, Any] | None = None) -> list[str]:
+def record_session(
+    path: Path, event: str, step: int, now: dict[str, Any], written_by: dict[str, Any] | None = None
+) -> list[str]:
     """Append this process's start ("start") or resume ("resume", from checkpoint ``step``) to the run's
-    sessions.jsonl, with its ``setup()``; returns what differs from the setup that computed the
-    checkpoint (``written_by``, its meta.json's; else the run's last session, where known).
+    sessions.jsonl, with its setup ``now`` (``setup()``); returns what differs from the setup that
+    computed the checkpoint (``written_by``, its meta.json's; else the run's last session, where known).
 
     One JSON line per session, appended and fsynced: the run's own history of where each part of it ran.
     """
-    now = setup()
     before = None
     if event == "resume":
         before = written_by if isinstance(written_by, dict) else last_session(path)
@@ -175,26 +176,21 @@ def record_session(path: Path, event: str, step: int, written_by: dict[str, Any]
         **({"changes": changes} if changes else {}),
     }
     try:
-        fd = os.open(path / SESSIONS_FILE, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        fd = os.open(path / SESSIONS_FILE, os.O_RDWR | os.O_APPEND | os.O_CREAT | os.O_CLOEXEC, 0o644)
         with os.fdopen(fd, "ab", buffering=0) as f:
             if not stat.S_ISREG(os.fstat(fd).st_mode):
                 raise RunDirError(
                     f"{path / SESSIONS_FILE} is not a regular file; td3 writes only regular files there"
                 )
             # a line torn by an earlier kill is ended first, so this one parses on its own
-            if os.fstat(fd).st_size and not _ends_in_newline(path / SESSIONS_FILE):
+            size = os.fstat(fd).st_size
+            if size and os.pread(fd, 1, size - 1) != b"\n":
                 f.write(b"\n")
             f.write((json.dumps(entry) + "\n").encode())
             os.fsync(fd)
     except OSError as err:
         raise write_error(err, path / SESSIONS_FILE) from None
     return changes
-
-
-def _ends_in_newline(file: Path) -> bool:
-    with open(file, "rb") as f:
-        f.seek(-1, os.SEEK_END)
-        return f.read(1) == b"\n"
 
 
 def create(path: Path, record: dict[str, Any]) -> None:

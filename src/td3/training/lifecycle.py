@@ -221,8 +221,8 @@ class Lifecycle:
             # First, before the logs are cut back to the checkpoint: a disk that cannot take this line
             # stops the resume with nothing changed.
             event, written_by = ("start", None) if restored is None else ("resume", restored[1].get("setup"))
-            changes = rundir.record_session(self.run_dir, event, t, written_by)
             self._setup = rundir.setup()
+            changes = rundir.record_session(self.run_dir, event, t, self._setup, written_by)
             resume_step = t if restored is not None else None
             logger = RunLogger(self.run_dir, resume_step, self._started_mirrors(resume_step))
             session = Session(logger, bar, stop)
