@@ -41,6 +41,10 @@ def test_train_writes_the_run_directory(tmp_path) -> None:
 
     plotted = runner.invoke(app, ["plot", str(out), "--out", str(tmp_path / "c.png"), "--ref", "-200"])
     assert plotted.exit_code == 0 and (tmp_path / "c.png").stat().st_size > 10_000, plotted.output
+    per_seed = runner.invoke(
+        app, ["plot", str(out), "--x", "wall", "--per-seed", "--out", str(tmp_path / "w.png")]
+    )
+    assert per_seed.exit_code == 0 and (tmp_path / "w.png").stat().st_size > 10_000, per_seed.output
 
     extended = runner.invoke(app, ["train", "--resume", str(out), "--steps", "800", "--quiet", "--no-video"])
     assert extended.exit_code == 0, extended.output

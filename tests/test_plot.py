@@ -233,3 +233,37 @@ def test_wall_axis_unit_and_reference_legend() -> None:
     assert wall_unit(600.0) == (1.0, "seconds") and wall_unit(601.0) == (60.0, "minutes")
     assert ref_legend("reference", 4372.44) == "reference: 4372.44"
     assert ref_legend("goal: 3000", 3000.0) == "goal: 3000"  # the value is not said twice
+
+
+def test_per_seed_draws_each_run_alone(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """--per-seed: a line per run in seed order within its setting, labelled with the seed, each run's
+    own wall-clock span (a slow seed's line goes on past where the fast one ended)."""
+    from matplotlib.figure import Figure
+
+    from td3.use.plot import group_runs
+
+    fast = _timed_run(tmp_path, "fast", 1, [(0, 0.0, 1.0), (1000, 10.0, 2.0), (2000, 20.0, 3.0)])
+    slow = _timed_run(tmp_path, "slow", 0, [(0, 2.0, 1.5), (1000, 4.0, 5.0), (2000, 6.0, 9.0)])
+    other = fake_run(tmp_path, "other", 0, preset="paper")
+    runs = [read_run(d) for d in (fast, slow, other)]
+    assert [[r.seed for r in g] for g in group_runs(runs)] == [[1, 0], [0]]
+    assert [[(r.setting, r.seed) for r in g] for g in group_runs(runs, per_seed=True)] == [
+        [("fujimoto", 0)],
+        [("fujimoto", 1)],
+        [("paper", 0)],
+    ]
+
+    figures: list[Figure] = []
+    real_savefig = Figure.savefig
+    monkeypatch.setattr(
+        Figure, "savefig", lambda fig, *a, **k: figures.append(fig) or real_savefig(fig, *a, **k)
+    )
+    plot_runs([fast, slow], tmp_path / "seeds.png", x="wall", per_seed=True)
+    lines = figures[-1].axes[0].get_lines()
+    assert [ln.get_label() for ln in lines] == ["fujimoto: s0", "fujimoto: s1"]
+    np.testing.assert_array_equal(lines[0].get_xdata(), [1.5, 5.0, 9.0])  # slow's own span, to 9 s
+    np.testing.assert_array_equal(lines[0].get_ydata(), [2.0, 4.0, 6.0])
+    np.testing.assert_array_equal(lines[1].get_xdata(), [1.0, 2.0, 3.0])
+    plot_runs([fast, slow], tmp_path / "mean.png", x="wall")
+    (mean,) = figures[-1].axes[0].get_lines()
+    assert mean.get_label().startswith("fujimoto: mean of 2 seeds") and mean.get_xdata()[-1] == 3.0

@@ -476,12 +476,29 @@ def plot(
     x: Annotated[
         str, typer.Option("--x", help="x axis: steps (env steps) or wall (wall-clock time of each run)")
     ] = "steps",
+    per_seed: Annotated[
+        bool,
+        typer.Option(
+            "--per-seed",
+            help="one line per run, labelled with its seed, instead of the mean over seeds (for --x wall "
+            "when seeds ran on different cores or machines)",
+        ),
+    ] = False,
 ) -> None:
     """Plot evaluation return against steps (or wall-clock time): mean over seeds with a band across them."""
     from td3.use.plot import plot_runs
 
     with _user_errors():
-        path = plot_runs(run_dirs, out, ref=ref, title=title, ref_label=ref_label, max_step=max_step, x=x)
+        path = plot_runs(
+            run_dirs,
+            out,
+            ref=ref,
+            title=title,
+            ref_label=ref_label,
+            max_step=max_step,
+            x=x,
+            per_seed=per_seed,
+        )
     typer.echo(f"wrote {path}")
 
 

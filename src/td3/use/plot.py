@@ -7,8 +7,11 @@ runs longer than 10 minutes), to compare loops or machines at equal time.
 A setting is the preset plus any config field the run changed from it (``--set``), e.g.
 "fujimoto, matmul_dtype=bfloat16". Runs that share env and setting are different seeds of it: their
 line is the mean over seeds at the evaluation steps all of them reached, with a band across seeds
-(min-max for 1-2 seeds, a 95% Student-t interval of the mean for 3 or more). The figure is drawn
-without pyplot, so it never touches the caller's matplotlib backend.
+(min-max for 1-2 seeds, a 95% Student-t interval of the mean for 3 or more). With ``per_seed`` each
+run is a line of its own instead (labelled with its seed): the honest view against wall-clock time of
+seeds that ran on different cores or machines, where a mean would mix their speeds and stop where the
+fastest run ended. The figure is drawn without pyplot, so it never touches the caller's matplotlib
+backend.
 """
 
 from __future__ import annotations
@@ -237,6 +240,17 @@ def _band(table: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
     return mean, mean - half, mean + half, "band: 95% t-interval of the mean"
 
 
+def group_runs(runs: Sequence[Run], per_seed: bool = False) -> list[list[Run]]:
+    """The plot's lines, in the order their first run was given: the runs of each (env, setting), or,
+    with ``per_seed``, each run alone (seeds of one setting next to each other, in seed order)."""
+    groups: dict[tuple[str, str], list[Run]] = {}
+    for run in runs:
+        groups.setdefault((run.env_name, run.setting), []).append(run)
+    if not per_seed:
+        return list(groups.values())
+    return [[run] for g in groups.values() for run in sorted(g, key=lambda r: r.seed)]
+
+
 WALL_MINUTES_AFTER_S = 600.0  # wall-clock axes longer than this read in minutes
 
 
@@ -268,6 +282,7 @@ def plot_runs(
     ref_label: str = "reference",
     max_step: int | None = None,
     x: str = "steps",
+    per_seed: bool = False,
 ) -> Path:
     """Plot the evaluation curves of ``run_dirs`` into the PNG ``out_path`` (written atomically).
 
@@ -276,6 +291,7 @@ def plot_runs(
     ``ref`` draws a dashed horizontal line labelled ``ref_label`` and its value (e.g. a paper's score).
     ``max_step`` keeps the evaluations up to that env step (e.g. to compare runs of different lengths).
     ``x``: ``"steps"`` (env steps) or ``"wall"`` (wall-clock seconds of each run, see ``wall_curve``).
+    ``per_seed``: one line per run directory, labelled with its seed, instead of the mean over seeds.
     """
     if x not in X_AXES:
         raise ConfigError(f"x must be one of {', '.join(X_AXES)}, got {x!r}")
@@ -301,10 +317,7 @@ def plot_runs(
                 run.steps, run.returns = run.steps[keep], run.returns[keep]
                 run.wall_s = run.wall_s[keep] if run.wall_s is not None else None
             runs.append(run)
-    groups: dict[tuple[str, str], list[Run]] = {}
-    for run in runs:
-        groups.setdefault((run.env_name, run.setting), []).append(run)
-    curves = [(wall_curve if x == "wall" else curve)(g) for g in groups.values()]
+    curves = [(wall_curve if x == "wall" else curve)(g) for g in group_runs(runs, per_seed)]
     per_unit, unit = wall_unit(max(float(c.steps[-1]) for c in curves)) if x == "wall" else (1.0, "")
 
     fig = Figure(figsize=(8, 5), dpi=150, layout="constrained")
@@ -315,7 +328,10 @@ def plot_runs(
     for c, color in zip(curves, colors, strict=True):
         n = len(c.seeds)
         name = c.setting if len(envs) == 1 else f"{c.env_name} {c.setting}"
-        label = f"{name}: {'1 seed' if n == 1 else f'mean of {n} seeds'}"
+        if per_seed:
+            label = f"{name}: s{c.seeds[0]}"
+        else:
+            label = f"{name}: {'1 seed' if n == 1 else f'mean of {n} seeds'}"
         if c.band:
             label += f" ({c.band})"
         marker = "o" if c.steps.size <= 25 else None
