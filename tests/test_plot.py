@@ -160,7 +160,8 @@ def _with_config(run: Path, **changes) -> Path:
     return run
 
 
-def test_long_labels_go_below_the_axes_inside_the_figure(tmp_path: Path, monkeypatch) -> None:
+def _saved_figures(monkeypatch: pytest.MonkeyPatch) -> list:
+    """The matplotlib Figures that plot_runs saves from now on, in order (savefig still writes them)."""
     from matplotlib.figure import Figure
 
     figures: list[Figure] = []
@@ -171,6 +172,11 @@ def test_long_labels_go_below_the_axes_inside_the_figure(tmp_path: Path, monkeyp
         real_savefig(fig, *args, **kwargs)
 
     monkeypatch.setattr(Figure, "savefig", savefig)
+    return figures
+
+
+def test_long_labels_go_below_the_axes_inside_the_figure(tmp_path: Path, monkeypatch) -> None:
+    figures = _saved_figures(monkeypatch)
     short = [fake_run(tmp_path, "a", 0), fake_run(tmp_path, "b", 0, preset="paper")]
     plot_runs(short, tmp_path / "short.png")
     assert figures[-1].axes[0].get_legend() is not None and not figures[-1].legends
@@ -238,8 +244,6 @@ def test_wall_axis_unit_and_reference_legend() -> None:
 def test_per_seed_draws_each_run_alone(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """--per-seed: a line per run in seed order within its setting, labelled with the seed, each run's
     own wall-clock span (a slow seed's line goes on past where the fast one ended)."""
-    from matplotlib.figure import Figure
-
     from td3.use.plot import group_runs
 
     fast = _timed_run(tmp_path, "fast", 1, [(0, 0.0, 1.0), (1000, 10.0, 2.0), (2000, 20.0, 3.0)])
@@ -253,11 +257,7 @@ def test_per_seed_draws_each_run_alone(tmp_path: Path, monkeypatch: pytest.Monke
         [("paper", 0)],
     ]
 
-    figures: list[Figure] = []
-    real_savefig = Figure.savefig
-    monkeypatch.setattr(
-        Figure, "savefig", lambda fig, *a, **k: figures.append(fig) or real_savefig(fig, *a, **k)
-    )
+    figures = _saved_figures(monkeypatch)
     plot_runs([fast, slow], tmp_path / "seeds.png", x="wall", per_seed=True)
     lines = figures[-1].axes[0].get_lines()
     assert [ln.get_label() for ln in lines] == ["fujimoto: s0", "fujimoto: s1"]
