@@ -65,6 +65,8 @@ def test_presets_match_the_spec() -> None:
         "no-tps",
         "no-dp",
         "td7",
+        "her",
+        "her-ddpg",
         "fast",
         "fast-cpu",
     }

@@ -187,7 +187,7 @@ def test_an_onnx_episode_matches_td3_eval(asym_run, tmp_path) -> None:
     linear dynamics: a 1e-7 action difference changes the return by about that much, so the returns must
     agree to 1e-5 relative, on 5 seeds."""
     session = ort_session(td3.export(asym_run, tmp_path / "p.onnx").path)
-    returns, _, _ = evaluate_run(asym_run, episodes=5, seed=1000)
+    (returns, _, _), _ = evaluate_run(asym_run, episodes=5, seed=1000)
     for i, want in enumerate(returns):
         got, _, _ = episode(ASYM_ID, lambda o: session.run(None, {"obs": o})[0], 1000 + i)
         assert got == pytest.approx(want, rel=1e-5, abs=1e-6)
@@ -202,7 +202,7 @@ def test_ant_export_matches_td3_eval(ant_run, tmp_path) -> None:
     rounding, and (2) a free-running ONNX episode's return is td3 eval's to 1e-2 relative."""
     session = ort_session(td3.export(ant_run, tmp_path / "p.onnx").path)
     policy = td3.load(ant_run).policy
-    (want,), (length,), _ = evaluate_run(ant_run, episodes=1, seed=1003)
+    ((want,), (length,), _), _ = evaluate_run(ant_run, episodes=1, seed=1003)
 
     # td3 eval's episode, replayed: Ant's bounds are [-1, 1], so td3 eval steps the env with the tanh output,
     # computed in a batch of EVAL_BATCH rows (the rest padding).
@@ -415,7 +415,7 @@ def test_a_td7_export_carries_the_encoder_and_equals_the_checkpoint_policy(td7_r
     state = jax.device_get(train_state_from(policy.agent, groups, td7_run))
     current = act_on_host({"actor": state.actor, "encoder": state.fixed_encoder}, obs) * scale + offset
     assert np.abs(current - want).max() > 1e-2
-    returns, _, _ = evaluate_run(td7_run, episodes=3, seed=1000)
+    (returns, _, _), _ = evaluate_run(td7_run, episodes=3, seed=1000)
     session = ort_session(exported.path)
     for i, ret in enumerate(returns):
         got, _, _ = episode(ASYM_ID, lambda o: session.run(None, {"obs": o})[0], 1000 + i)

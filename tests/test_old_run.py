@@ -69,7 +69,7 @@ def test_the_old_run_loads_and_evaluates_without_being_changed(tmp_path) -> None
     loaded = td3.load(run)
     action = loaded.policy(np.zeros(3, np.float32))
     assert action.shape == (1,) and -2.0 <= float(action[0]) <= 2.0  # Pendulum's torque bounds
-    returns, lengths, step = evaluate_run(run, episodes=2)
+    (returns, lengths, _), step = evaluate_run(run, episodes=2)
     assert step == 500 and returns.shape == (2,) and list(lengths) == [200, 200]
     assert np.all(returns < 0)  # Pendulum's rewards are never positive
     assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before

@@ -18,7 +18,7 @@ def test_ant_bullet_trains_and_evaluates(tmp_path) -> None:
     assert td3.load(tmp_path / "run").record["spaces"]["obs_dim"] == 28  # the course's ant: obs 28, 8 actions
     from td3.use.evaluate import evaluate_run
 
-    returns, lengths, step = evaluate_run(tmp_path / "run", episodes=1, seed=3)
+    (returns, lengths, _), step = evaluate_run(tmp_path / "run", episodes=1, seed=3)
     assert step == 500 and returns.shape == (1,) and 1 <= lengths[0] <= 1000
 
 

@@ -220,8 +220,8 @@ def test_an_episode_return_does_not_depend_on_how_many_are_asked(finished_run) -
     """Every policy call has the same batch shape, so episode i is the same in td3 eval --episodes 1 and 3."""
     from td3.use.evaluate import evaluate_run
 
-    one, _, _ = evaluate_run(finished_run, episodes=1, seed=50)
-    three, _, _ = evaluate_run(finished_run, episodes=3, seed=50)
+    (one, _, _), _ = evaluate_run(finished_run, episodes=1, seed=50)
+    (three, _, _), _ = evaluate_run(finished_run, episodes=3, seed=50)
     assert one[0] == three[0]
 
 

@@ -87,7 +87,7 @@ def test_evaluation_and_load_use_the_checkpoint_policy(tmp_path) -> None:
     # td3 eval runs the checkpoint policy: its returns equal those of the deployed parameters' policy.
     from td3.use.evaluate import evaluate_run
 
-    returns, lengths, step = evaluate_run(tmp_path / "r", episodes=2, seed=1000)
+    (returns, lengths, _), step = evaluate_run(tmp_path / "r", episodes=2, seed=1000)
     assert step == 1000 and list(lengths) == [200, 200]
     env = gym.make("Pendulum-v1")
     by_hand = []

@@ -422,13 +422,20 @@ def eval_(
     ] = 1000,
 ) -> None:
     """Evaluate a trained agent deterministically and print each episode's return."""
+    import numpy as np
+
     from td3.use.evaluate import evaluate_run
 
     with _user_errors():
-        returns, lengths, step = evaluate_run(run_dir, episodes=episodes, seed=seed)
+        (returns, lengths, success), step = evaluate_run(run_dir, episodes=episodes, seed=seed)
+    reported = np.isfinite(success)
     for i, (ret, length) in enumerate(zip(returns, lengths, strict=True)):
-        typer.echo(f"episode {i}: return {ret:.2f} (length {length})")
-    typer.echo(f"checkpoint step {step}: mean {returns.mean():.2f} std {returns.std():.2f} over {episodes}")
+        won = f", success {success[i]:.0f}" if reported[i] else ""
+        typer.echo(f"episode {i}: return {ret:.2f} (length {length}{won})")
+    rate = f", success rate {success[reported].mean():.2f}" if reported.any() else ""
+    typer.echo(
+        f"checkpoint step {step}: mean {returns.mean():.2f} std {returns.std():.2f} over {episodes}{rate}"
+    )
 
 
 @app.command()

@@ -94,8 +94,42 @@ class TD3Config:
     )
     normalize_obs: bool = _f(
         False,
-        "vectorized loop: feed actor and critics observations standardized by running statistics of "
-        "every observation collected (saved in checkpoints and used by td3 eval and export)",
+        "feed actor and critics observations standardized by running statistics of every observation "
+        "collected (saved in checkpoints and used by evaluation, td3 eval, video and export)",
+    )
+    obs_clip: float = _f(
+        0.0,
+        "with normalize_obs: clip each standardized observation to [-obs_clip, obs_clip] "
+        "(Plappert et al. 2018: 5); 0 = no clip",
+    )
+    her_strategy: str = _f(
+        "none",
+        "Hindsight Experience Replay on a goal env (Andrychowicz et al. 2017): future, final or episode "
+        "relabels sampled transitions with a goal achieved later in / at the end of / anywhere in their "
+        "episode, the reward recomputed by the env's compute_reward; none = plain replay",
+    )
+    her_k: int = _f(
+        4, "HER: relabeled goals per real one; k / (k + 1) of every mini-batch is relabeled (4: 80%)"
+    )
+    random_action_prob: float = _f(
+        0.0,
+        "after start_steps: probability that an env step takes a uniform random action instead of the "
+        "noisy actor's (Plappert et al. 2018: 0.3); 0 = the paper's exploration",
+    )
+    action_l2: float = _f(
+        0.0,
+        "step 13: the actor's loss adds action_l2 * mean(pi(s)^2), a penalty on actions in [-1, 1] "
+        "(Plappert et al. 2018: 1.0); 0 = the paper's loss",
+    )
+    clip_target: bool = _f(
+        False,
+        "step 9: clip the Bellman target to [-1/(1-gamma), 0], the returns that rewards in [-1, 0] "
+        "allow (Plappert et al. 2018, for sparse -1/0 rewards)",
+    )
+    updates_per_round: int = _f(
+        0,
+        "with update_every > 1: updates in each round (Plappert et al. 2018: 40 every 2 episodes of 50 "
+        "steps); 0 = update_every, one update per env step",
     )
     algorithm: str = _f(
         "td3", "the learner: td3, or td7 (TD3 plus SALE, LAP, hard target copies, policy checkpoints)"
@@ -145,6 +179,11 @@ class TD3Config:
     def replace(self, **changes: Any) -> TD3Config:
         """A copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)
+
+    @property
+    def round_updates(self) -> int:
+        """Updates in each round of update_every env steps."""
+        return self.updates_per_round or self.update_every
 
     def resolved(self) -> TD3Config:
         """This config as a run uses it: ``matmul_dtype="auto"`` replaced by the dtype this machine gets."""
@@ -283,6 +322,7 @@ def _check_ranges(c: TD3Config) -> None:
     )
     need(c.updates_per_step >= 1, f"updates_per_step must be >= 1, got {c.updates_per_step}")
     need(c.n_step >= 1, f"n_step must be >= 1, got {c.n_step}")
+    _check_goal_recipe(c, need)
     for name in ("actor_hidden_sizes", "critic_hidden_sizes"):
         need(all(h >= 1 for h in getattr(c, name)), f"{name} must be positive, got {getattr(c, name)}")
     for name in ("weight_decay", "v_min", "v_max", "expl_noise_max"):
@@ -297,6 +337,40 @@ def _check_ranges(c: TD3Config) -> None:
         c.expl_noise_max == 0 or c.expl_noise_max >= c.expl_noise,
         f"expl_noise_max ({c.expl_noise_max}) must be 0 or >= expl_noise ({c.expl_noise}): "
         "each env's std is drawn from [expl_noise, expl_noise_max]",
+    )
+
+
+HER_STRATEGIES = ("none", "future", "final", "episode")
+
+
+def _check_goal_recipe(c: TD3Config, need: Any) -> None:
+    """The settings of goal-conditioned tasks (HER, Plappert et al.'s recipe): each in range."""
+    need(
+        c.her_strategy in HER_STRATEGIES,
+        f"her_strategy must be one of {', '.join(HER_STRATEGIES)}, got {c.her_strategy!r}",
+    )
+    need(c.her_k >= 1, f"her_k must be >= 1 (relabeled goals per real one), got {c.her_k}")
+    for name in ("obs_clip", "random_action_prob", "action_l2"):
+        need(math.isfinite(getattr(c, name)), f"{name} must be a finite number, got {getattr(c, name)}")
+    need(c.obs_clip >= 0, f"obs_clip must be >= 0 (0 = no clip), got {c.obs_clip}")
+    need(
+        c.obs_clip == 0 or c.normalize_obs, "obs_clip clips standardized observations: set normalize_obs=true"
+    )
+    need(0 <= c.random_action_prob <= 1, f"random_action_prob must be in [0, 1], got {c.random_action_prob}")
+    need(c.action_l2 >= 0, f"action_l2 must be >= 0, got {c.action_l2}")
+    need(
+        not c.clip_target or c.gamma < 1,
+        "clip_target clips to [-1/(1-gamma), 0], which needs gamma < 1",
+    )
+    need(
+        not (c.clip_target and c.critic_atoms),
+        "clip_target is for scalar critics; C51 critics (critic_atoms) clip to [v_min, v_max] already",
+    )
+    need(c.updates_per_round >= 0, f"updates_per_round must be >= 0, got {c.updates_per_round}")
+    need(
+        c.updates_per_round == 0 or c.update_every > 1,
+        "updates_per_round sets the updates of a round of update_every env steps: set update_every > 1 "
+        "too (the her preset: update_every=100, updates_per_round=40)",
     )
 
 
@@ -330,6 +404,11 @@ def _check_td7(c: TD3Config, need: Any) -> None:
         "updates_per_step": 1,
         "n_step": 1,
         "expl_noise_max": 0.0,
+        "her_strategy": "none",
+        "random_action_prob": 0.0,
+        "action_l2": 0.0,
+        "clip_target": False,
+        "updates_per_round": 0,
     }
     used = [f"{k}={getattr(c, k)}" for k, off in unsupported.items() if getattr(c, k) != off]
     need(not used, f"{', '.join(used)} is not part of td7; leave it at its default with algorithm=td7")
@@ -340,6 +419,9 @@ _PAPER_SHORT_START = ("InvertedPendulum", "InvertedDoublePendulum", "Reacher")
 # Classic-control tasks (not in the paper) learn within ~20k steps, less than the 25k random steps of the
 # MuJoCo presets; every preset starts learning on them after 1,000 random steps instead.
 _CLASSIC_SHORT_START = ("Pendulum", "MountainCarContinuous")
+
+# Reaching tasks: an epoch of Plappert et al.'s schedule is 10 cycles there (1,000 steps of one worker).
+_REACH_TASKS = ("FetchReach", "PandaReach")
 
 # fast-cpu: FastTD3's recipe at 1/32 of its envs and batch and half its widths, so that one update
 # takes tens of milliseconds on one laptop core. It keeps FastTD3's ratio of sampled rows per env step
@@ -363,6 +445,33 @@ _FAST_RECIPE: dict[str, Any] = dict(
     normalize_obs=True,
 )
 
+# Plappert et al. 2018 (arXiv 1802.09464, "Multi-Goal Reinforcement Learning"), the recipe of its
+# DDPG + HER on the Fetch tasks (openai/baselines her/), on TD3's update and its 15 steps unchanged; the data
+# is HER's. One worker: their 19 MPI workers' epoch of 95,000 env steps is 5,000 steps here (1,000 on
+# FetchReach), so evaluations come every single-worker epoch. Sources per setting in docs/her.md.
+_HER_RECIPE: dict[str, Any] = dict(
+    hidden_sizes=(256, 256, 256),  # 3 x 256, ReLU
+    actor_lr=1e-3,
+    critic_lr=1e-3,
+    batch_size=256,
+    buffer_size=1_000_000,
+    gamma=0.98,  # 1 - 1/T for 50-step episodes
+    tau=0.05,  # their polyak 0.95; they apply it once per cycle, TD3's steps 14-15 every delayed update
+    action_l2=1.0,
+    clip_target=True,  # the target in [-1/(1-gamma), 0]
+    expl_noise=0.2,
+    random_action_prob=0.3,
+    start_steps=0,  # no random warm-up: random_action_prob explores from the first step
+    update_every=100,  # a cycle: 2 episodes of 50 steps, then 40 updates
+    updates_per_round=40,
+    normalize_obs=True,  # running mean and std, clipped at 5
+    obs_clip=5.0,
+    her_strategy="future",
+    her_k=4,
+    eval_every=5_000,
+    eval_episodes=10,
+)
+
 _PRESETS: dict[str, dict[str, Any]] = {
     # The authors' current code: 256-256, lr 3e-4, batch 256, 25k random steps.
     "fujimoto": {},
@@ -377,6 +486,10 @@ _PRESETS: dict[str, dict[str, Any]] = {
     # TD7 (Fujimoto et al. 2023) with its authors' hyperparameters (sfujim/TD7): TD3's, plus SALE, LAP,
     # hard target copies every 250 updates, value clipping and policy checkpoints (the td7 fields' defaults).
     "td7": dict(algorithm="td7"),
+    # Goal-conditioned tasks with sparse rewards (Fetch, Panda): TD3 + HER with Plappert et al.'s recipe.
+    "her": dict(_HER_RECIPE),
+    # Plappert et al.'s own algorithm, DDPG + HER: the same recipe with td3's DDPG switches.
+    "her-ddpg": dict(_HER_RECIPE, num_critics=1, policy_noise=0.0, policy_delay=1),
     # FastTD3 (Seo et al. 2025) on MuJoCo Playground's DM Control Suite tasks, its published settings
     # (its CheetahRun config, which its authors give for DM Control tasks in general): 1024 envs, 2
     # updates per step of all envs, batch 32768, C51 critics with 101 atoms on [-500, 500], 3-step
@@ -429,6 +542,8 @@ def preset(name: str, env_id: str | None = None, **overrides: Any) -> TD3Config:
     task = env_id.split(":")[-1] if env_id and not env_id.startswith("playground") else ""
     if task.startswith(_CLASSIC_SHORT_START) or (name == "paper" and task.startswith(_PAPER_SHORT_START)):
         values["start_steps"] = 1_000
+    if name.startswith("her") and task.startswith(_REACH_TASKS):
+        values["eval_every"] = 1_000  # Plappert et al.'s FetchReach epoch: 10 cycles, not 50
     values.update(overrides)
     return TD3Config.from_dict(values)
 

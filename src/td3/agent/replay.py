@@ -100,18 +100,27 @@ class ReplayBuffer:
         idx = rng.integers(0, self.size, size=batch_size if rounds is None else (rounds, batch_size))
         return self.gather(idx)
 
-    def gather(self, idx: np.ndarray) -> Batch:
-        """The transitions at ring indices ``idx`` (any shape), as a Batch of that leading shape."""
+    @property
+    def sampleable(self) -> int:
+        """Transitions a mini-batch may be drawn from (HER's buffer: those of finished episodes only)."""
+        return self.size
+
+    def next_obs_at(self, idx: np.ndarray) -> np.ndarray:
+        """s' of the transitions at ring indices ``idx`` (any shape), a new array."""
         nxt = self.next_row[idx]
         next_obs = self.obs[np.maximum(nxt, 0)]
         ends = nxt < 0  # episode ends: s' is in final_obs (a few rows per batch)
         if ends.any():
             next_obs[ends] = self.final_obs[-1 - nxt[ends]]
+        return next_obs
+
+    def gather(self, idx: np.ndarray) -> Batch:
+        """The transitions at ring indices ``idx`` (any shape), as a Batch of that leading shape."""
         rows = (
             self.obs[self.obs_row[idx]],
             self.action[idx],
             self.reward[idx],
-            next_obs,
+            self.next_obs_at(idx),
             self.terminated[idx],
         )
         # numpy arrays: every consumer of a host batch is a jitted function, which takes them as jax.Array

@@ -112,7 +112,9 @@ class TD3(struct.PyTreeNode):
             critic_opt=self.critic_tx.init(critic),
             step=jnp.zeros((), jnp.int32),
             key=noise_key,
-            obs_norm=ObsNorm.create(self.obs_dim) if self.config.normalize_obs else None,
+            obs_norm=ObsNorm.create(self.obs_dim, self.config.obs_clip)
+            if self.config.normalize_obs
+            else None,
         )
 
     def act(self, actor: Params, obs: jax.Array) -> jax.Array:
@@ -171,6 +173,8 @@ class TD3(struct.PyTreeNode):
             return jax.lax.stop_gradient(self.project(batch.reward, bootstrap, probs))  # step 9
         y_next = jnp.min(next_out, axis=0)  # step 8: clipped double-Q (a no-op with one critic)
         y = batch.reward + discount * (1.0 - batch.terminated) * y_next  # step 9: truncation bootstraps
+        if c.clip_target:  # rewards in [-1, 0]: no return lies outside [-1/(1-gamma), 0] (Plappert et al.)
+            y = jnp.clip(y, -1.0 / (1.0 - c.gamma), 0.0)
         return jax.lax.stop_gradient(y)
 
     def update(self, state: TrainState, batch: Batch) -> tuple[TrainState, dict[str, jax.Array]]:
@@ -195,7 +199,11 @@ class TD3(struct.PyTreeNode):
 
         def delayed(_: None) -> tuple[Params, optax.OptState, Params, Params, jax.Array]:
             def actor_loss(actor: Params) -> jax.Array:
-                return -jnp.mean(self.q1(critic, batch.obs, self.act(actor, batch.obs)))  # step 13
+                action = self.act(actor, batch.obs)
+                loss = -jnp.mean(self.q1(critic, batch.obs, action))  # step 13
+                if c.action_l2:  # Plappert et al.'s penalty on the actions, in [-1, 1] units
+                    loss = loss + c.action_l2 * jnp.mean(jnp.square(action))
+                return loss
 
             loss_pi, grads = jax.value_and_grad(actor_loss)(state.actor)
             updates, actor_opt = self.actor_tx.update(grads, state.actor_opt, state.actor)  # step 13

@@ -20,6 +20,7 @@ import jax
 import numpy as np
 
 from td3.agent.config import TD3Config
+from td3.agent.her import HerReplay
 from td3.agent.lap import PrioritizedReplay
 from td3.agent.learners import learner
 from td3.agent.replay import ReplayBuffer
@@ -135,9 +136,9 @@ def of_run(run_dir: Path) -> Expected:
     else:
         # The buffer the classic loop makes: td7 with LAP keeps priorities beside the transitions.
         prioritized = config.algorithm == "td7" and config.lap
-        layout = (PrioritizedReplay if prioritized else ReplayBuffer).layout(
-            config.buffer_size, obs_dim, act_dim
-        )
+        buffer = PrioritizedReplay if prioritized else ReplayBuffer
+        buffer = HerReplay if config.her_strategy != "none" else buffer  # with its episodes' indices
+        layout = buffer.layout(config.buffer_size, obs_dim, act_dim)
         groups["replay"] = {
             name: Member(dtype, shape, longest, config.buffer_size if name == "capacity" else None)
             for name, (dtype, shape, longest) in layout.items()

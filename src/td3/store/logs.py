@@ -21,6 +21,7 @@ from td3.errors import RunDirError, write_error
 from td3.store import rundir
 
 EVAL_COLUMNS = ("step", "return_mean", "return_std", "return_min", "return_max", "episodes", "wall_s")
+SUCCESS_COLUMN = "success_rate"  # a goal env's runs: the share of evaluation episodes that succeeded
 EPISODE_COLUMNS = ("step", "return", "length")
 
 
@@ -141,14 +142,16 @@ class Progress:
         if self._bar is not None and (step % 100 == 0 or step == self.total):
             self._bar.update(self._task, completed=step, rate=self.rate)
 
-    def evaluated(self, step: int, mean: float, std: float) -> None:
+    def evaluated(self, step: int, mean: float, std: float, success: float | None = None) -> None:
+        """An evaluation's mean return (and, for a goal env, its success rate) on the bar or a line."""
         self.last_eval = mean
+        won = f" success {success:.0%}" if success is not None and success == success else ""
         if self._bar is not None:
-            self._bar.update(self._task, eval=f"{mean:.1f}")
+            self._bar.update(self._task, eval=f"{mean:.1f}{won}")
         elif self.enabled:
             remaining = (self.total - step) / self.rate if self.rate > 0 else float("nan")
             print(
-                f"step {step}/{self.total}  eval {mean:.1f} +- {std:.1f}  "
+                f"step {step}/{self.total}  eval {mean:.1f} +- {std:.1f}{won}  "
                 f"{self.rate:.0f} steps/s  ETA {_hms(remaining)}",
                 flush=True,
             )
@@ -272,7 +275,11 @@ class RunLogger:
     """
 
     def __init__(
-        self, run_dir: Path, resume_step: int | None = None, mirrors: tuple[Mirror, ...] = ()
+        self,
+        run_dir: Path,
+        resume_step: int | None = None,
+        mirrors: tuple[Mirror, ...] = (),
+        success: bool = False,
     ) -> None:
         SummaryWriter = _summary_writer()  # noqa: N806 - a class
 
@@ -281,7 +288,8 @@ class RunLogger:
         if resume_step is not None:
             truncate_csv(run_dir / "eval.csv", resume_step)
             truncate_csv(run_dir / "episodes.csv", resume_step)
-        self.eval = CsvLog(run_dir / "eval.csv", EVAL_COLUMNS)
+        self.success = success  # eval.csv's last column is the success rate (goal envs)
+        self.eval = CsvLog(run_dir / "eval.csv", EVAL_COLUMNS + ((SUCCESS_COLUMN,) if success else ()))
         self.episodes = CsvLog(run_dir / "episodes.csv", EPISODE_COLUMNS)
         try:
             self.tb = SummaryWriter(str(run_dir / "tb"), purge_step=resume_step, flush_secs=30)
@@ -309,9 +317,15 @@ class RunLogger:
         if self.mirrors:  # every episode: no dict to build where nothing mirrors
             self._mirror(step, {"train/episode_return": float(ret), "train/episode_length": float(length)})
 
-    def evaluation(self, step: int, returns: Any, wall_s: float) -> None:
+    def evaluation(self, step: int, returns: Any, wall_s: float, success: Any = None) -> float | None:
+        """One evaluation's row; a goal env's run also logs the success rate of ``success`` (per episode:
+        1, 0 or NaN where not reported), which it returns (NaN if no episode reported one)."""
         self.check()
-        self.eval.write(
+        rate = None
+        if self.success:
+            known = [float(s) for s in (success if success is not None else []) if s == s]
+            rate = sum(known) / len(known) if known else float("nan")
+        values = [
             step,
             f"{returns.mean():.6g}",
             f"{returns.std():.6g}",
@@ -319,19 +333,22 @@ class RunLogger:
             f"{returns.max():.6g}",
             len(returns),
             f"{wall_s:.2f}",
-        )
+        ]
+        self.eval.write(*values, *([f"{rate:.6g}"] if rate is not None else []))
         self.tb.add_scalar("eval/return_mean", float(returns.mean()), step)
         self.tb.add_scalar("eval/return_std", float(returns.std()), step)
-        self._mirror(
-            step,
-            {
-                "eval/return_mean": float(returns.mean()),
-                "eval/return_std": float(returns.std()),
-                "eval/return_min": float(returns.min()),
-                "eval/return_max": float(returns.max()),
-                "eval/wall_s": float(wall_s),
-            },
-        )
+        scalars = {
+            "eval/return_mean": float(returns.mean()),
+            "eval/return_std": float(returns.std()),
+            "eval/return_min": float(returns.min()),
+            "eval/return_max": float(returns.max()),
+            "eval/wall_s": float(wall_s),
+        }
+        if rate is not None and rate == rate:
+            self.tb.add_scalar("eval/success_rate", rate, step)
+            scalars["eval/success_rate"] = rate
+        self._mirror(step, scalars)
+        return rate
 
     def scalars(self, step: int, values: dict[str, float]) -> None:
         self.check()

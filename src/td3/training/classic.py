@@ -6,9 +6,16 @@ sampled mini-batch in). Randomness comes from one seeded numpy Generator (action
 noise, mini-batch indices, reset seeds) and the JAX key inside the TrainState (smoothing noise).
 
 ``update_every`` > 1 (off by default) changes the schedule, as Spinning Up's TD3 does: every
-update_every env steps, that many updates in one call, each on its own mini-batch; exploration
-acts with a host copy of the actor. ``overlap_updates`` also lets the env collect the next round
-while the device runs this one, so exploration uses the actor one round older.
+update_every env steps, that many updates (or ``updates_per_round``) in one call, each on its own
+mini-batch; exploration acts with a host copy of the actor. ``overlap_updates`` also lets the env
+collect the next round while the device runs this one, so exploration uses the actor one round older.
+
+Goal envs (a Dict observation, flattened by td3.envs.make): ``her_strategy`` fills a HER buffer
+(td3.agent.her) that relabels goals as it samples; ``normalize_obs`` keeps running statistics of every
+observation collected, updated on the host with each finished episode's observations and copied into
+the learner's state, which acts, updates, evaluates and is saved with them; ``random_action_prob``
+replaces that share of the noisy actions by uniform ones (Plappert et al. 2018). Evaluation also
+reports the success rate of a goal env (``info["is_success"]`` at each episode's last step).
 
 Resume is exact: a checkpoint holds the TrainState, the buffer, the Generator state and, for the
 episode in progress, its reset seed and the actions taken since. Resuming resets the training env
@@ -31,10 +38,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from td3.agent.config import TD3Config
+from td3.agent.her import HerReplay, Relabel
 from td3.agent.learners import LearnerState, learner
 from td3.agent.networks import act_on_host
+from td3.agent.normalize import ObsNorm
+from td3.agent.normalize import apply as normalize
 from td3.agent.replay import ReplayBuffer
 from td3.agent.update import TD3, Batch, TrainState
+from td3.envs.goals import reward_fn
 from td3.envs.make import EnvLike, make_env
 from td3.errors import (
     CheckpointError,
@@ -52,7 +63,9 @@ from td3.use.policy import train_state_from
 
 # Jitted once per (config, space sizes): TD3 is a frozen, hashable dataclass passed as a static argument,
 # so runs with equal settings in one process (resumes, notebooks, tests) share the compiled functions.
-_act = jax.jit(lambda agent, params, obs: agent.act(params, obs), static_argnums=0)
+_act = jax.jit(
+    lambda agent, params, obs_norm, obs: agent.policy(params, obs_norm, obs), static_argnums=0
+)  # obs_norm None (no normalize_obs) is the plain pi(s)
 
 
 @functools.partial(jax.jit, static_argnums=0, donate_argnums=1)
@@ -61,7 +74,7 @@ def _update_and_act(
 ) -> tuple[TrainState, dict[str, jax.Array], jax.Array]:
     """One update (steps 4-15), then pi(s) for the next env step with the updated actor: one dispatch."""
     state, metrics = agent.update(state, batch)
-    return state, metrics, agent.act(state.actor, obs)
+    return state, metrics, agent.policy(state.actor, state.obs_norm, obs)
 
 
 @functools.partial(jax.jit, static_argnums=0, donate_argnums=1)
@@ -84,6 +97,7 @@ class Episode:
     obs: np.ndarray
     actions: list[np.ndarray] = field(default_factory=list)
     ret: float = 0.0
+    seen: list[np.ndarray] | None = None  # normalize_obs: its observations so far, for the statistics
 
 
 @dataclass
@@ -100,6 +114,8 @@ class Carry:
     # td7 (td3.training.td7): whether its updates have started, and its policy checkpoints' counters.
     allow_train: bool = False
     schedule: Any = None
+    # normalize_obs: the running statistics on the host (numpy), the master copy of state.obs_norm.
+    obs_norm: ObsNorm | None = None
 
 
 def _check_finite(obs: np.ndarray, reward: float, step: int) -> None:
@@ -124,6 +140,8 @@ class ClassicLoop:
         spaces = record["spaces"]
         self.agent = learner(config, spaces["obs_dim"], spaces["act_dim"])
         self.seed = int(record["seed"])
+        self.relabel = self._relabel(spaces) if config.her_strategy != "none" else None
+        self.success = "goal" in spaces  # a goal env: evaluations report the success rate
         n_eval = min(config.eval_episodes, EVAL_BATCH)
         self.eval_envs = [_eval_env(env_like) for _ in range(n_eval)]
         self._update_and_act = functools.partial(_update_and_act, self.agent)
@@ -155,12 +173,26 @@ class ClassicLoop:
         obs = np.asarray(obs, np.float32)
         _check_finite(obs, 0.0, 0)
         acting = jax.device_get(state.actor) if self.config.update_every > 1 else None
-        return Carry(state, buffer, rng, Episode(reset_seed, obs), acting=acting)
+        obs_norm = jax.device_get(state.obs_norm) if state.obs_norm is not None else None
+        episode = Episode(reset_seed, obs, seen=[obs] if obs_norm is not None else None)
+        return Carry(state, buffer, rng, episode, acting=acting, obs_norm=obs_norm)
+
+    def _relabel(self, spaces: dict[str, Any]) -> Relabel:
+        """HER's relabeling for this env: its goal columns and its compute_reward (EnvError if none)."""
+        reward = reward_fn(self.env, spaces)
+        goal = spaces["goal"]
+        achieved, desired = tuple(goal["achieved"]), tuple(goal["desired"])
+        return Relabel(achieved, desired, reward, self.config.her_strategy, self.config.her_k)  # type: ignore[arg-type]
 
     def _new_buffer(self) -> ReplayBuffer:
-        return ReplayBuffer(self.config.buffer_size, self.agent.obs_dim, self.agent.act_dim)
+        c, obs_dim, act_dim = self.config, self.agent.obs_dim, self.agent.act_dim
+        if self.relabel is not None:
+            return HerReplay(c.buffer_size, obs_dim, act_dim, self.relabel)
+        return ReplayBuffer(c.buffer_size, obs_dim, act_dim)
 
     def _buffer_from(self, arrays: dict[str, np.ndarray]) -> ReplayBuffer:
+        if self.relabel is not None:
+            return HerReplay.from_arrays(arrays, self.relabel)
         return ReplayBuffer.from_arrays(arrays)
 
     def steps_done(self, carry: Carry) -> int:
@@ -201,11 +233,16 @@ class ClassicLoop:
             raise CheckpointError(f"checkpoint in {self.run_dir} is inconsistent ({err})") from None
         if buffer.obs.shape[1] != self.agent.obs_dim or buffer.capacity != self.config.buffer_size:
             raise CheckpointError("the checkpoint's replay buffer does not match the run's settings")
+        if state.obs_norm is not None:
+            carry.obs_norm = jax.device_get(state.obs_norm)
         # Rebuild the env's state: same reset seed, same actions.
         obs, _ = self.env.reset(seed=episode.reset_seed)
+        episode.seen = [np.asarray(obs, np.float32)] if carry.obs_norm is not None else None
         for action in ep_arrays["actions"]:
             obs, *_ = self.env.step(action)
             episode.actions.append(action)
+            if episode.seen is not None:
+                episode.seen.append(np.asarray(obs, np.float32))
         if not np.array_equal(np.asarray(obs, np.float32), episode.obs):
             raise CheckpointError(
                 "replaying the episode in progress did not reproduce its observation: this env is not "
@@ -215,14 +252,17 @@ class ClassicLoop:
 
     # -- the chunk ---------------------------------------------------------------------------
 
-    def evaluate(self, carry: Carry) -> np.ndarray:
-        return self._evaluate_params(self.agent.deployed(carry.state))
+    def evaluate(self, carry: Carry) -> tuple[np.ndarray, np.ndarray | None]:
+        return self._evaluate_params(self.agent.deployed(carry.state), carry.state.obs_norm)
 
-    def _evaluate_params(self, params: Any) -> np.ndarray:
-        """The returns of the deterministic policy of ``params`` on the evaluation envs."""
-        policy = lambda obs: np.asarray(self._act(params, obs))  # noqa: E731
-        returns, _ = evaluate(policy, self.eval_envs, self.config.eval_episodes, self.seed + EVAL_SEED_OFFSET)
-        return returns
+    def _evaluate_params(
+        self, params: Any, obs_norm: ObsNorm | None = None
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """The returns (and a goal env's successes) of the deterministic policy of ``params``."""
+        policy = lambda obs: np.asarray(self._act(params, obs_norm, obs))  # noqa: E731
+        seed = self.seed + EVAL_SEED_OFFSET
+        scores = evaluate(policy, self.eval_envs, self.config.eval_episodes, seed)
+        return scores.returns, scores.success if self.success else None
 
     def advance(self, carry: Carry, until: int, session: Session) -> tuple[Carry, dict[str, float] | None]:
         """Env steps up to ``until`` (or the step at which a stop signal arrived); mutates ``carry``."""
@@ -257,10 +297,10 @@ class ClassicLoop:
     def _mean_action(self, carry: Carry) -> Any:
         """pi(s) of the current observation, before exploration noise."""
         if carry.acting is not None:  # update_every > 1: act on the host, never behind a round
-            return act_on_host(carry.acting, carry.episode.obs)
+            return act_on_host(carry.acting, normalize(carry.obs_norm, carry.episode.obs))
         if self._ahead is not None:
             return self._ahead
-        return self._act(self.agent.exploring(carry.state), carry.episode.obs)
+        return self._act(self.agent.exploring(carry.state), carry.state.obs_norm, carry.episode.obs)
 
     def _action(self, carry: Carry) -> np.ndarray:
         c, act_dim, rng = self.config, self.agent.act_dim, carry.rng
@@ -270,6 +310,8 @@ class ClassicLoop:
             noise_free = self._mean_action(carry)
             noise = rng.normal(0.0, c.expl_noise, act_dim)
             action = np.clip(np.asarray(noise_free) + noise, -1.0, 1.0).astype(np.float32)
+            if c.random_action_prob and rng.random() < c.random_action_prob:  # Plappert et al.'s random_eps
+                action = rng.uniform(-1.0, 1.0, act_dim).astype(np.float32)
         self._ahead = None
         return action
 
@@ -284,30 +326,42 @@ class ClassicLoop:
         episode.actions.append(action)
         episode.ret += reward
         episode.obs = next_obs
+        if episode.seen is not None:
+            episode.seen.append(next_obs)
         carry.t = t = t + 1
         if not (terminated or truncated):
             return None
         session.episode(t, episode.ret, len(episode.actions))
+        if carry.obs_norm is not None and episode.seen is not None:
+            self._observe(carry, np.stack(episode.seen))
         reset_seed = int(carry.rng.integers(2**31))
         obs, _ = self.env.reset(seed=reset_seed)
         obs = np.asarray(obs, np.float32)
         _check_finite(obs, 0.0, t)
-        carry.episode = Episode(reset_seed, obs)
+        carry.episode = Episode(reset_seed, obs, seen=[obs] if carry.obs_norm is not None else None)
         return len(episode.actions), episode.ret
+
+    def _observe(self, carry: Carry, observations: np.ndarray) -> None:
+        """normalize_obs: a finished episode's observations join the running statistics, on the host and
+        in the learner's state (a copy of a few numbers that queues behind any update in flight)."""
+        assert carry.obs_norm is not None
+        carry.obs_norm = carry.obs_norm.update(observations)
+        carry.state = carry.state.replace(obs_norm=jax.tree.map(jnp.asarray, carry.obs_norm))
 
     def _learn(self, carry: Carry, ended: tuple[int, float] | None) -> None:
         """TD3's schedule: one update after each env step once start_steps are done (or rounds of them)."""
         c, t, buffer, rng = self.config, carry.t, carry.buffer, carry.rng
-        if not (t > c.start_steps and len(buffer) >= c.batch_size):
+        if not (t > c.start_steps and buffer.sampleable >= c.batch_size):
             return
         assert self._updates is not None  # advance set it before the first step
         if c.update_every > 1:
             if t % c.update_every == 0:
-                # update_every updates in one call (Spinning Up's schedule; off by default), each on
-                # its own mini-batch drawn now (step 4), dispatched asynchronously.
-                batches = buffer.sample(rng, c.batch_size, rounds=c.update_every)
+                # A round of updates in one call (Spinning Up's schedule, or Plappert et al.'s 40 every
+                # 2 episodes; off by default), each on its own mini-batch drawn now (step 4), dispatched
+                # asynchronously.
+                batches = buffer.sample(rng, c.batch_size, rounds=c.round_updates)
                 carry.state, m, new_actor = self._update_round(carry.state, batches)
-                self._updates += c.update_every
+                self._updates += c.round_updates
                 self._metrics.append(m)
                 if c.overlap_updates:
                     # Explore with the previous round's actor while this round runs on the device.
@@ -321,7 +375,7 @@ class ClassicLoop:
             # This update leaves the actor as it is (step 13 runs every policy_delay-th update), so the
             # next action is the same before and after it: dispatch it first, and the env steps on the
             # host while the update runs on the device.
-            early = self._act(carry.state.actor, carry.episode.obs)
+            early = self._act(carry.state.actor, carry.state.obs_norm, carry.episode.obs)
         # Steps 4-15, dispatched asynchronously; also returns pi(s') with the updated actor.
         carry.state, m, ahead = self._update_and_act(carry.state, batch, carry.episode.obs)
         self._ahead = early if early is not None else ahead

@@ -175,8 +175,9 @@ class Loop(Protocol):
         """
         ...
 
-    def evaluate(self, carry: Any) -> np.ndarray:
-        """The returns of one deterministic evaluation of the carry's policy."""
+    def evaluate(self, carry: Any) -> tuple[np.ndarray, np.ndarray | None]:
+        """One deterministic evaluation of the carry's policy: each episode's return, and where the env is
+        a goal env its success (1, 0, or NaN where the env did not report it), else None."""
         ...
 
     def train_state(self, carry: Any) -> LearnerState:
@@ -224,7 +225,8 @@ class Lifecycle:
             self._setup = rundir.setup()
             changes = rundir.record_session(self.run_dir, event, t, self._setup, written_by)
             resume_step = t if restored is not None else None
-            logger = RunLogger(self.run_dir, resume_step, self._started_mirrors(resume_step))
+            success = "goal" in self.record["spaces"]  # a goal env: eval.csv has its success rate
+            logger = RunLogger(self.run_dir, resume_step, self._started_mirrors(resume_step), success)
             session = Session(logger, bar, stop)
             if restored is not None:
                 session.episodes_done = int(restored[1]["episodes_done"])
@@ -243,9 +245,10 @@ class Lifecycle:
             t_start = time.perf_counter() - elapsed0
 
             def evaluation(carry: Any, step: int) -> np.ndarray:
-                returns = np.asarray(loop.evaluate(carry), np.float64)
-                session.logger.evaluation(step, returns, time.perf_counter() - t_start)
-                bar.evaluated(step, float(returns.mean()), float(returns.std()))
+                returns, won = loop.evaluate(carry)
+                returns = np.asarray(returns, np.float64)
+                rate = session.logger.evaluation(step, returns, time.perf_counter() - t_start, won)
+                bar.evaluated(step, float(returns.mean()), float(returns.std()), rate)
                 if self.hooks.on_evaluation is not None:
                     self.hooks.on_evaluation(step, returns)
                 return returns

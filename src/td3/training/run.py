@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from td3.agent.config import TD3Config, preset
+from td3.agent.her import HerReplay
 from td3.agent.lap import PrioritizedReplay
 from td3.agent.replay import ReplayBuffer
 from td3.envs.make import EnvLike, env_name, make_env, space_info
@@ -98,7 +99,6 @@ VECTOR_ONLY = {
     "updates_per_step": 1,
     "n_step": 1,
     "expl_noise_max": 0.0,
-    "normalize_obs": False,
 }
 
 
@@ -116,4 +116,5 @@ def _check_memory(config: TD3Config, spaces: dict[str, Any]) -> None:
     """Refuse a replay buffer that cannot fit in memory, before it (or anything else) is made."""
     obs_dim, act_dim = int(spaces["obs_dim"]), int(spaces["act_dim"])
     buffer = PrioritizedReplay if config.algorithm == "td7" and config.lap else ReplayBuffer
+    buffer = HerReplay if config.her_strategy != "none" else buffer
     check_buffer(config.buffer_size, buffer.row_bytes(obs_dim, act_dim))

@@ -132,7 +132,7 @@ class TD7Loop(ClassicLoop):
     # -- acting and learning -----------------------------------------------------------------
 
     def _mean_action(self, carry: Carry) -> Any:
-        return self._act(self.agent.exploring(cast(TD7State, carry.state)), carry.episode.obs)
+        return self._act(self.agent.exploring(cast(TD7State, carry.state)), None, carry.episode.obs)
 
     def _random(self, carry: Carry) -> bool:
         return not carry.allow_train
@@ -170,7 +170,7 @@ class TD7Loop(ClassicLoop):
                 if self._updates % c.target_update_rate == 0:
                     lap_buffer.reset_max_priority()
 
-    def evaluate(self, carry: Carry) -> np.ndarray:
+    def evaluate(self, carry: Carry) -> tuple[np.ndarray, np.ndarray | None]:
         return self._evaluate_params(self.agent.deployed(cast(TD7State, carry.state)))
 
 

@@ -228,6 +228,13 @@ def _check(config: TD3Config) -> None:
             "the vectorized loop runs updates_per_step updates after each step of all envs; "
             "leave update_every at 1 and overlap_updates off"
         )
+    goal = {"her_strategy": "none", "random_action_prob": 0.0, "updates_per_round": 0}
+    used = [f"{k}={getattr(config, k)}" for k, off in goal.items() if getattr(config, k) != off]
+    if used:
+        raise ConfigError(
+            f"{', '.join(used)} is for goal envs on the classic loop (a Gymnasium env with a Dict "
+            "observation, e.g. FetchPush-v4); the vectorized loop has no HER buffer"
+        )
     if config.n_step > 1 and config.buffer_size % config.num_envs:
         raise ConfigError(
             f"n_step > 1 needs buffer_size ({config.buffer_size}) to be a multiple of num_envs "
@@ -360,8 +367,8 @@ class VectorLoop:
         }
         return groups, {"loop": LOOP}
 
-    def evaluate(self, carry: Carry) -> np.ndarray:
-        return np.asarray(_evaluate(self.vector, carry.train, self.eval_key), np.float64)
+    def evaluate(self, carry: Carry) -> tuple[np.ndarray, None]:
+        return np.asarray(_evaluate(self.vector, carry.train, self.eval_key), np.float64), None
 
     def advance(self, carry: Carry, until: int, session: Session) -> tuple[Carry, dict[str, float] | None]:
         """One chunk. Chunks end at multiples of chunk_steps (and at the end), whichever session of the

@@ -3,13 +3,14 @@
 Episode i of every evaluation starts from ``reset(seed=seed + i)``, so evaluations are stateless
 and comparable across steps (the authors' code also re-seeds its evaluation env each time).
 Several env instances run in lockstep so the policy is called once per step for all of them.
+A goal env's success is ``info["is_success"]`` at each episode's last step (Plappert et al.'s measure).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import cast
+from typing import NamedTuple, cast
 
 import gymnasium as gym
 import numpy as np
@@ -22,10 +23,25 @@ BatchPolicy = Callable[[np.ndarray], np.ndarray]
 EVAL_BATCH = 10
 
 
-def evaluate(
-    policy: BatchPolicy, envs: Sequence[gym.Env], episodes: int, seed: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """Returns and lengths of ``episodes`` deterministic episodes.
+class Scores(NamedTuple):
+    """Per episode: the return, the length, and ``info["is_success"]`` at its last step (NaN where the
+    env does not report it)."""
+
+    returns: np.ndarray
+    lengths: np.ndarray
+    success: np.ndarray
+
+
+def success_rate(success: np.ndarray | None) -> float:
+    """The mean of the reported successes; NaN where none was reported."""
+    if success is None:
+        return float("nan")
+    known = success[np.isfinite(success)]
+    return float(known.mean()) if known.size else float("nan")
+
+
+def evaluate(policy: BatchPolicy, envs: Sequence[gym.Env], episodes: int, seed: int) -> Scores:
+    """Returns, lengths and successes of ``episodes`` deterministic episodes.
 
     ``policy`` maps a (max(len(envs), EVAL_BATCH), obs_dim) batch to actions in the envs' action
     units; rows of finished or absent envs are padding, so the batch shape never changes.
@@ -33,6 +49,7 @@ def evaluate(
     n = len(envs)
     returns = np.zeros(episodes, np.float64)
     lengths = np.zeros(episodes, np.int64)
+    success = np.full(episodes, np.nan)
     obs_space = cast(gym.spaces.Box, envs[0].observation_space)  # make_env's: a Box (gymnasium types a Space)
     obs = np.zeros((max(n, EVAL_BATCH), int(np.prod(obs_space.shape))), np.float32)
     slot_episode = [-1] * n  # which episode each env is running, -1 = idle
@@ -55,7 +72,7 @@ def evaluate(
         for slot, ep in enumerate(slot_episode):
             if ep < 0:
                 continue
-            o, r, terminated, truncated, _ = envs[slot].step(actions[slot])
+            o, r, terminated, truncated, info = envs[slot].step(actions[slot])
             if not (np.all(np.isfinite(o)) and np.isfinite(float(r))):
                 raise NonFiniteError(
                     f"evaluation episode {ep} produced a non-finite observation or reward at its "
@@ -65,14 +82,14 @@ def evaluate(
             returns[ep] += float(r)
             lengths[ep] += 1
             if terminated or truncated:
+                if "is_success" in info:
+                    success[ep] = float(info["is_success"])
                 start(slot)
-    return returns, lengths
+    return Scores(returns, lengths, success)
 
 
-def evaluate_run(
-    run_dir: str | Path, episodes: int = 10, seed: int = 1000
-) -> tuple[np.ndarray, np.ndarray, int]:
-    """Deterministic returns and lengths of a run directory's latest checkpoint, and its step."""
+def evaluate_run(run_dir: str | Path, episodes: int = 10, seed: int = 1000) -> tuple[Scores, int]:
+    """Deterministic returns, lengths and successes of a run directory's latest checkpoint, and its step."""
     from td3.envs.ids import gym_env_id
     from td3.envs.make import make_env
     from td3.errors import EnvError
@@ -84,5 +101,4 @@ def evaluate_run(
         raise EnvError(f"{run_dir} was trained on a custom env; evaluate it from Python with td3.load")
     # A vectorized run's playground:TASK is evaluated here one env at a time, as playground-gym:TASK.
     envs = [make_env(gym_env_id(env_id)) for _ in range(min(episodes, EVAL_BATCH))]
-    returns, lengths = evaluate(loaded.policy.normalized, envs, episodes, seed)
-    return returns, lengths, loaded.step
+    return evaluate(loaded.policy.normalized, envs, episodes, seed), loaded.step

@@ -169,6 +169,14 @@ def policy_arrays(run_dir: str | Path) -> tuple[dict[str, np.ndarray], dict[str,
         std = (np.sqrt(np.asarray(norm.var, np.float32)) + np.float32(STD_EPS)).astype(np.float32)
         meta["obs_mean"], meta["obs_std"] = mean.tolist(), std.tolist()
         meta["input"] = "obs: float32 [batch, obs_dim], raw: standardized inside, (obs - obs_mean) / obs_std"
+        if norm.clip > 0:  # obs_clip: the standardized values clipped, as in training
+            meta["obs_clip"] = float(norm.clip)
+            meta["input"] += f", clipped to +-{norm.clip:g}"
+    keys = record["spaces"].get("obs_keys")
+    if keys is not None:  # a Dict observation: the flat vector is its values in this key order
+        meta["obs_keys"] = keys
+        order = ", ".join(f"{key} ({size})" for key, size in keys)
+        meta["input"] += f"; obs is the concatenation of the Dict observation's {order}"
     return arrays, meta
 
 
@@ -220,6 +228,14 @@ def onnx_model(arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> Any:
         nodes.append(helper.make_node("Sub", ["obs", "obs_mean"], ["centred"], name="centre"))
         nodes.append(helper.make_node("Div", ["centred", "obs_std"], ["standardized"], name="standardize"))
         x = "standardized"
+        if "obs_clip" in meta:
+            clip = float(meta["obs_clip"])
+            inits += [numpy_helper.from_array(np.float32(-clip), "obs_clip_low")]
+            inits += [numpy_helper.from_array(np.float32(clip), "obs_clip_high")]
+            nodes.append(
+                helper.make_node("Clip", [x, "obs_clip_low", "obs_clip_high"], ["clipped"], name="obs_clip")
+            )
+            x = "clipped"
 
     def dense(prefix: str, i: int, source: str) -> str:
         kernel, bias = arrays[f"{prefix}kernel_{i}"], arrays[f"{prefix}bias_{i}"]
@@ -431,6 +447,7 @@ class NumpyPolicy:
             self.metadata: dict[str, Any] = json.loads(str(arrays.pop("metadata")))
             self.scale, self.offset = arrays.pop("scale"), arrays.pop("offset")
             self._mean, self._std = arrays.pop("obs_mean", None), arrays.pop("obs_std", None)
+            self._clip = float(self.metadata.get("obs_clip", 0.0))
             actor, encoder = _layers(arrays, ""), _layers(arrays, "encoder_")
         except FileNotFoundError:
             raise ExportError(f"{path} does not exist") from None
@@ -462,6 +479,8 @@ class NumpyPolicy:
         obs = np.asarray(obs, np.float32)
         if self._mean is not None:
             obs = (obs - self._mean) / self._std
+            if self._clip > 0:
+                obs = np.clip(obs, -self._clip, self._clip)
         if self.architecture == "td7":
             from td3.agent.td7 import act_on_host as td7_act_on_host
 
