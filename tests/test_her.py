@@ -300,3 +300,74 @@ def test_the_her_preset_is_plappert_et_al_on_td3s_update() -> None:
     ddpg = td3.preset("her-ddpg", "FetchPush-v4")
     assert (ddpg.num_critics, ddpg.policy_noise, ddpg.policy_delay) == (1, 0.0, 1)
     assert json.loads(json.dumps(c.to_dict()))["her_strategy"] == "future"
+
+
+@pytest.fixture(scope="module")
+def two_seeds(tmp_path_factory) -> list[Path]:
+    """Two seeds of a short HER run on the point, evaluated every 500 steps."""
+    out = tmp_path_factory.mktemp("her")
+    config = _train(out, "future", 500, "probe").agent.config.replace(eval_every=500)
+    runs = []
+    for seed in (0, 1):
+        td3.train(point_goal, config, steps=1_500, seed=seed, out=out / f"s{seed}", progress=False)
+        runs.append(out / f"s{seed}")
+    return runs
+
+
+def test_success_rate_reaches_plots_cards_summaries_and_compare(two_seeds, tmp_path) -> None:
+    from td3.sweeps.summary import _final_success
+    from td3.use.card import last_evaluation
+    from td3.use.compare import compare
+    from td3.use.plot import plot_runs, read_run
+
+    column = [[float(r["success_rate"]) for r in _rows(run / "eval.csv")] for run in two_seeds]
+    assert [read_run(run, "success").returns.tolist() for run in two_seeds] == column
+    assert [_final_success(run) for run in two_seeds] == [c[-1] for c in column]
+    assert last_evaluation(two_seeds[0])["success_rate"] == column[0][-1]
+    png = plot_runs(two_seeds, tmp_path / "success.png", metric="success")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # The same runs as two groups: their success scores are equal, so P(X > Y) is exactly one half.
+    result = compare([("a", two_seeds), ("b", two_seeds)], reps=200, metric="success")
+    assert result.scores["a"].tolist() == [[c[-1]] for c in column]
+    assert result.improvement[0][2] == pytest.approx(0.5)
+
+
+def test_a_run_without_goals_has_no_success_curve(two_seeds, tmp_path) -> None:
+    from td3.errors import RunDirError
+    from td3.use.plot import read_run
+
+    run = tmp_path / "plain"
+    run.mkdir()
+    (run / "config.json").write_text((two_seeds[0] / "config.json").read_text())
+    rows = (two_seeds[0] / "eval.csv").read_text().splitlines()
+    (run / "eval.csv").write_text("\n".join(line.rsplit(",", 1)[0] for line in rows) + "\n")
+    with pytest.raises(RunDirError, match="has no success_rate column: only runs on a goal env"):
+        read_run(run, "success")
+
+
+@pytest.mark.needs_module("onnxruntime", 'the extra: pip install -e ".[export]"')
+def test_export_holds_the_key_order_and_the_clipped_normalizer(two_seeds, tmp_path) -> None:
+    """ONNX and npz take the flat observation, standardize and clip it inside, and act as td3.load's policy;
+    observations 100 standard deviations out are clipped at 5 by all three."""
+    import onnxruntime as ort
+
+    from td3.use.export import export, numpy_policy
+
+    onnx = export(two_seeds[0], tmp_path / "p.onnx")
+    export(two_seeds[0], tmp_path / "p.npz")
+    assert onnx.metadata["obs_keys"] == [["achieved_goal", 2], ["desired_goal", 2], ["observation", 2]]
+    assert onnx.metadata["obs_clip"] == 5.0 and "clipped to +-5" in onnx.metadata["input"]
+    policy = td3.load(two_seeds[0]).policy
+    norm = policy.obs_norm
+    rng = np.random.default_rng(0)
+    obs = rng.uniform(-1, 1, (32, 6)).astype(np.float32)
+    obs[:8] = np.asarray(norm.mean) + 100 * np.sqrt(np.asarray(norm.var))  # far out: clipped
+    want = policy(obs)
+    session = ort.InferenceSession(str(tmp_path / "p.onnx"), providers=["CPUExecutionProvider"])
+    (got,) = session.run(None, {"obs": obs})
+    assert np.allclose(got, want, atol=1e-5) and np.allclose(
+        numpy_policy(tmp_path / "p.npz")(obs), want, atol=1e-5
+    )
+    clipped = obs.copy()
+    clipped[:8] = np.asarray(norm.mean) + 5 * (np.sqrt(np.asarray(norm.var)) + 0.01)  # exactly at the clip
+    assert np.allclose(policy(clipped[:8]), want[:8], atol=1e-5)

@@ -491,8 +491,13 @@ def plot(
             "when seeds ran on different cores or machines)",
         ),
     ] = False,
+    metric: Annotated[
+        str,
+        typer.Option(help="y axis: return, or success (a goal env's evaluation success rate, 0 to 1)"),
+    ] = "return",
 ) -> None:
-    """Plot evaluation return against steps (or wall-clock time): mean over seeds with a band across them."""
+    """Plot evaluation return (or success rate) against steps or wall-clock time: mean over seeds with a
+    band across them."""
     from td3.use.plot import plot_runs
 
     with _user_errors():
@@ -505,6 +510,7 @@ def plot(
             max_step=max_step,
             x=x,
             per_seed=per_seed,
+            metric=metric,
         )
     typer.echo(f"wrote {path}")
 
@@ -547,6 +553,12 @@ def compare(
     seed: Annotated[
         int, typer.Option(help="seed of the bootstrap: the same seed gives the same intervals")
     ] = 0,
+    metric: Annotated[
+        str,
+        typer.Option(
+            help="score: return, or success (goal envs' evaluation success rate, already on 0 to 1)"
+        ),
+    ] = "return",
 ) -> None:
     """Compare groups of runs over tasks with rliable (Agarwal et al., NeurIPS 2021).
 
@@ -579,7 +591,9 @@ def compare(
     from td3.use.compare import plot_comparison
 
     with _user_errors():
-        result = run_compare(groups, refs=ref or [], step=step, last=last, reps=reps, seed=seed)
+        result = run_compare(
+            groups, refs=ref or [], step=step, last=last, reps=reps, seed=seed, metric=metric
+        )
         typer.echo(result.table())
         if out is not None:
             typer.echo(f"wrote {plot_comparison(result, out)}")

@@ -110,9 +110,10 @@ class HerReplay(ReplayBuffer):
         source = absolute.reshape(-1)[rows]
         goal = self.goals_for(rng, source)
         (a0, a1), (d0, d1) = self.relabel.achieved, self.relabel.desired
-        obs = batch.obs.reshape(-1, batch.obs.shape[-1])  # views: gather's arrays are its own copies
-        next_obs = batch.next_obs.reshape(-1, batch.next_obs.shape[-1])
-        reward = batch.reward.reshape(-1)
+        # Views of gather's arrays (numpy, its own copies), so the batch itself is relabeled.
+        obs = np.asarray(batch.obs).reshape(-1, batch.obs.shape[-1])
+        next_obs = np.asarray(batch.next_obs).reshape(-1, batch.next_obs.shape[-1])
+        reward = np.asarray(batch.reward).reshape(-1)
         obs[rows, d0:d1] = goal
         next_obs[rows, d0:d1] = goal
         reward[rows] = self.relabel.reward(next_obs[rows, a0:a1], goal)

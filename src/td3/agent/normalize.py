@@ -39,7 +39,7 @@ class ObsNorm(struct.PyTreeNode):
             jnp.zeros(obs_dim, jnp.float32), jnp.ones(obs_dim, jnp.float32), jnp.zeros((), jnp.float32), clip
         )
 
-    def update(self, obs: jax.Array) -> ObsNorm:
+    def update(self, obs: jax.Array | np.ndarray) -> ObsNorm:
         """The statistics of every row seen so far and the rows of ``obs`` ([n, obs_dim])."""
         xp = _xp(self.mean)
         obs = xp.asarray(obs).reshape(-1, self.mean.shape[0]).astype(xp.float32)
@@ -52,13 +52,13 @@ class ObsNorm(struct.PyTreeNode):
         m2 = self.var * self.count + batch_var * n + xp.square(delta) * (self.count * n / total)
         return ObsNorm(mean, (m2 / total).astype(xp.float32), xp.asarray(total, xp.float32), self.clip)
 
-    def __call__(self, obs: jax.Array) -> jax.Array:
+    def __call__(self, obs: Any) -> Any:
         """``(obs - mean) / (std + STD_EPS)`` in float32, clipped to +-clip where clip > 0."""
         xp = _xp(self.mean)
         out = (xp.asarray(obs).astype(xp.float32) - self.mean) / (xp.sqrt(self.var) + STD_EPS)
         return xp.clip(out, -self.clip, self.clip) if self.clip > 0 else out
 
 
-def apply(norm: ObsNorm | None, obs: jax.Array) -> jax.Array:
+def apply(norm: ObsNorm | None, obs: Any) -> Any:
     """``obs`` as the networks see it: standardized where the run normalizes, unchanged otherwise."""
     return obs if norm is None else norm(obs)

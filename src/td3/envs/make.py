@@ -172,7 +172,7 @@ class FlattenDict(gym.ObservationWrapper):
     def __init__(self, env: gym.Env) -> None:
         super().__init__(env)
         space = cast(gym.spaces.Dict, env.observation_space)
-        self.obs_keys = [[key, int(np.prod(leaf.shape))] for key, leaf in space.spaces.items()]
+        self.obs_keys = [[key, int(np.prod(leaf.shape or ()))] for key, leaf in space.spaces.items()]
         lows, highs = [], []
         for leaf in space.spaces.values():
             box = cast(gym.spaces.Box, leaf)

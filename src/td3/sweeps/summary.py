@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from td3.errors import RunDirError
 from td3.store import checkpoint, rundir
 from td3.sweeps.plan import OUTCOMES_FILE, SUMMARY_FILE, read_spec, read_status
 from td3.use import stats
@@ -28,6 +29,9 @@ SUMMARY_COLUMNS = (
     "final_iqm",
     "best_mean",
     "best_step",
+    "success_final_mean",
+    "success_ci95_low",
+    "success_ci95_high",
     "wall_s_mean",
     "failed",
     "stopped_early",
@@ -81,6 +85,13 @@ class Summary:
                     str(r["stopped_early"]),
                 ]
             )
+        if any(not math.isnan(r["success_final_mean"]) for r in self.rows):  # goal envs: the success rate
+            head.append("success (95% CI)")
+            for line, r in zip(lines[1:], self.rows, strict=True):
+                m, lo, hi = r["success_final_mean"], r["success_ci95_low"], r["success_ci95_high"]
+                line.append(
+                    "" if math.isnan(m) else f"{m:.2f}" + ("" if math.isnan(lo) else f" [{lo:.2f}, {hi:.2f}]")
+                )
         widths = [max(len(line[i]) for line in lines) for i in range(len(head))]
         text = ["  ".join(c.ljust(w) for c, w in zip(line, widths, strict=True)).rstrip() for line in lines]
         for r in self.rows:
@@ -134,6 +145,8 @@ def summarize(out: str | Path) -> Summary:
                 waiting.append(f"{env} {setting} s{t['seed']}: {_where(run_dir, status)}")
         finals = [float(r.returns[-1]) for r in done]
         mean, low, high = stats.t_interval(finals)
+        won = [_final_success(r.path) for r in done]  # goal envs: the final evaluation's success rate
+        won_mean, won_low, won_high = stats.t_interval([w for w in won if w is not None])
         best, best_step = stats.best_mean(done) if done else (math.nan, -1)
         rows.append(
             {
@@ -147,6 +160,9 @@ def summarize(out: str | Path) -> Summary:
                 "final_iqm": stats.iqm(finals),
                 "best_mean": best,
                 "best_step": best_step,
+                "success_final_mean": won_mean,
+                "success_ci95_low": won_low,
+                "success_ci95_high": won_high,
                 "wall_s_mean": float(np.mean(walls)) if walls else math.nan,
                 "failed": len(failures),
                 "stopped_early": stopped,
@@ -176,6 +192,16 @@ def _where(run_dir: Path, status: dict[str, Any]) -> str:
         + (" (its process is gone)" if gone else "")
         + ("; no checkpoint: starts over" if resume is None else f"; resumes from step {resume}")
     )
+
+
+def _final_success(run_dir: Path) -> float | None:
+    """The last evaluation's success rate of a goal env's run; None for other runs."""
+    from td3.use.plot import read_run
+
+    try:
+        return float(read_run(run_dir, "success").returns[-1])
+    except RunDirError:
+        return None
 
 
 def _last_wall(run_dir: Path) -> float:

@@ -88,11 +88,13 @@ def last_evaluation(run_dir: str | Path) -> dict[str, float] | None:
     if not rows:
         return None
     row, out = rows[-1], {}
-    for key in ("step", "return_mean", "return_std", "return_min", "return_max", "episodes"):
+    for key in ("step", "return_mean", "return_std", "return_min", "return_max", "episodes", "success_rate"):
         try:
             out[key] = float(row[key])
         except (KeyError, TypeError, ValueError):
             continue
+    if out.get("success_rate") is not None and not math.isfinite(out["success_rate"]):
+        del out["success_rate"]  # a goal env that reported no success: the returns still stand
     if not {"step", "return_mean", "return_std"} <= out.keys() or not all(map(math.isfinite, out.values())):
         return None
     return out
@@ -146,7 +148,20 @@ def metadata(
                                 "name": "mean_reward",
                                 "verified": False,
                                 "args": args,
-                            }
+                            },
+                            *(
+                                [
+                                    {
+                                        "type": "success_rate",
+                                        "value": f"{evaluation['success_rate']:.2f}",
+                                        "name": "success_rate",
+                                        "verified": False,
+                                        "args": args,
+                                    }
+                                ]
+                                if "success_rate" in evaluation
+                                else []
+                            ),
                         ],
                     }
                 ],
@@ -265,6 +280,11 @@ def card_text(
             f"**{evaluation['return_mean']:.2f} +/- {evaluation['return_std']:.2f}** (mean +/- std{spread}), "
             "the last row of the run's eval.csv."
         )
+        if "success_rate" in evaluation:
+            text.append(
+                f'Success rate (`info["is_success"]` at each episode\'s last step): '
+                f"**{evaluation['success_rate']:.2f}**{episodes}."
+            )
         if meta.get("step") is not None and int(evaluation["step"]) != int(meta["step"]):
             text.append(
                 f"The exported checkpoint is at step {meta['step']}, which that evaluation does not describe."

@@ -141,8 +141,9 @@ class Group:
     runs: dict[str, list[Run]]
 
 
-def read_group(name: str, paths: Sequence[str | Path]) -> Group:
-    """The runs under ``paths`` (run directories or folders holding them), by task, checked."""
+def read_group(name: str, paths: Sequence[str | Path], metric: str = "return") -> Group:
+    """The runs under ``paths`` (run directories or folders holding them), by task, checked; ``metric``
+    "success" reads each evaluation's success rate in place of its return (td3.use.plot.read_run)."""
     runs: list[Run] = []
     seen: set[Path] = set()
     for given in paths:
@@ -150,7 +151,7 @@ def read_group(name: str, paths: Sequence[str | Path]) -> Group:
             resolved = Path(path).resolve()
             if resolved not in seen:
                 seen.add(resolved)
-                runs.append(read_run(path))
+                runs.append(read_run(path, metric))
     by_task: dict[str, list[Run]] = {}
     for run in runs:
         by_task.setdefault(run.env_name, []).append(run)
@@ -371,13 +372,16 @@ def compare(
     last: int = 1,
     reps: int = 2000,
     seed: int = 0,
+    metric: str = "return",
 ) -> Comparison:
     """Compare ``groups`` of runs over their tasks (the module docstring says how).
 
     ``groups``: ``[NAME=]PATH[,PATH...]`` strings, or (name, paths) pairs. ``refs``: per task, a
     Reference or ``TASK=HIGH`` / ``TASK=LOW:HIGH`` strings; Table 1's scores where none is given.
     ``step``: score every task at this env step (default: per task, the last step every run evaluated);
-    ``last``: the evaluations averaged per run; ``reps`` and ``seed``: the bootstrap's. Raises a
+    ``last``: the evaluations averaged per run; ``reps`` and ``seed``: the bootstrap's. ``metric``
+    "success" scores goal envs' runs by their success rate, already on [0, 1] (the reference 0:1 for
+    every task unless ``refs`` says otherwise). Raises a
     CompareError or RunDirError (one line) on input that cannot be compared.
     """
     if reps < MIN_REPS:
@@ -395,7 +399,7 @@ def compare(
     for name in names:
         if names.count(name) > 1:
             raise CompareError(f"two groups are named {name}; name them, e.g. float32=DIR bfloat16=DIR")
-    read = [read_group(name, paths) for name, paths in parsed]
+    read = [read_group(name, paths, metric) for name, paths in parsed]
 
     first = read[0]
     tasks = list(first.runs)
@@ -410,7 +414,7 @@ def compare(
             )
     references: dict[str, Reference] = {}
     for task in tasks:
-        ref = reference(task, given)
+        ref = reference(task, given) if metric == "return" else given.get(task, Reference(1.0, 0.0, "rate"))
         if ref is None:
             raise CompareError(
                 f"no reference score for {task}; give one: --ref {task}=SCORE (or {task}=LOW:SCORE)"

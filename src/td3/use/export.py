@@ -230,8 +230,8 @@ def onnx_model(arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> Any:
         x = "standardized"
         if "obs_clip" in meta:
             clip = float(meta["obs_clip"])
-            inits += [numpy_helper.from_array(np.float32(-clip), "obs_clip_low")]
-            inits += [numpy_helper.from_array(np.float32(clip), "obs_clip_high")]
+            inits += [numpy_helper.from_array(np.array(-clip, np.float32), "obs_clip_low")]
+            inits += [numpy_helper.from_array(np.array(clip, np.float32), "obs_clip_high")]
             nodes.append(
                 helper.make_node("Clip", [x, "obs_clip_low", "obs_clip_high"], ["clipped"], name="obs_clip")
             )

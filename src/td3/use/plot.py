@@ -132,8 +132,18 @@ def read_csv_rows(file: Path) -> list[dict[str, str]] | None:
         raise RunDirError(f"{file} cannot be read ({err.strerror or err})") from None
 
 
-def read_run(path: str | Path) -> Run:
-    """config.json and eval.csv of a run directory; RunDirError (one line) when either is unusable."""
+METRICS = {"return": "return_mean", "success": "success_rate"}  # what a curve shows: eval.csv's column
+
+
+def read_run(path: str | Path, metric: str = "return") -> Run:
+    """config.json and eval.csv of a run directory; RunDirError (one line) when either is unusable.
+
+    ``metric="success"`` reads a goal env's success rate into ``Run.returns`` instead of the mean return
+    (each evaluation's share of successful episodes), so every curve and statistic works on it alike.
+    """
+    if metric not in METRICS:
+        raise ConfigError(f"metric must be one of {', '.join(METRICS)}, got {metric!r}")
+    column = METRICS[metric]
     path = Path(path)
     record = rundir.read_config(path)
     missing = [k for k in ("env_name", "preset", "seed") if k not in record]
@@ -152,11 +162,16 @@ def read_run(path: str | Path) -> Run:
         raise RunDirError(f"{file} is empty or lacks the step and return_mean columns")
     if not rows:
         raise RunDirError(f"{file} holds no evaluations yet; plot the run after its first evaluation")
+    if column not in rows[0]:
+        raise RunDirError(
+            f"{file} has no {column} column: only runs on a goal env (a Dict observation with achieved_goal "
+            "and desired_goal) log their success rate"
+        )
     steps, returns, episodes, walls = [], [], set(), []
     for i, row in enumerate(rows, start=2):
         try:
             steps.append(_step(row["step"]))
-            returns.append(float(row["return_mean"]))
+            returns.append(float(row[column]))
             if row.get("episodes"):
                 episodes.add(int(row["episodes"]))
             walls.append(float(row["wall_s"]) if row.get("wall_s") else math.nan)
@@ -283,6 +298,7 @@ def plot_runs(
     max_step: int | None = None,
     x: str = "steps",
     per_seed: bool = False,
+    metric: str = "return",
 ) -> Path:
     """Plot the evaluation curves of ``run_dirs`` into the PNG ``out_path`` (written atomically).
 
@@ -292,6 +308,7 @@ def plot_runs(
     ``max_step`` keeps the evaluations up to that env step (e.g. to compare runs of different lengths).
     ``x``: ``"steps"`` (env steps) or ``"wall"`` (wall-clock seconds of each run, see ``wall_curve``).
     ``per_seed``: one line per run directory, labelled with its seed, instead of the mean over seeds.
+    ``metric``: ``"return"`` or ``"success"`` (a goal env's evaluation success rate, from 0 to 1).
     """
     if x not in X_AXES:
         raise ConfigError(f"x must be one of {', '.join(X_AXES)}, got {x!r}")
@@ -309,7 +326,7 @@ def plot_runs(
         resolved = Path(d).resolve()
         if resolved not in seen:
             seen.add(resolved)
-            run = read_run(d)
+            run = read_run(d, metric)
             if max_step is not None:
                 keep = run.steps <= max_step
                 if not keep.any():
@@ -357,11 +374,15 @@ def plot_runs(
         )
 
     counts = sorted({e for r in runs for e in r.episodes})
+    what = "evaluation success rate" if metric == "success" else "evaluation return"
     if counts:
         n_eps = str(counts[0]) if len(counts) == 1 else f"{counts[0]}-{counts[-1]}"
-        ylabel = f"evaluation return (deterministic, mean of {n_eps} episodes)"
+        of = "share" if metric == "success" else "mean"
+        ylabel = f"{what} (deterministic, {of} of {n_eps} episodes)"
     else:
-        ylabel = "evaluation return (deterministic)"
+        ylabel = f"{what} (deterministic)"
+    if metric == "success":
+        ax.set_ylim(-0.03, 1.03)
     if x == "wall":
         ax.set_xlabel(f"wall-clock {unit} (from the start of training, compiles included)", fontsize=12)
     else:
