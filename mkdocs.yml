@@ -43,6 +43,7 @@ nav:
   - Home: README.md
   - Guides:
       - TD7: docs/td7.md
+      - Robot arms and HER: docs/her.md
       - The vectorized loop: docs/vector.md
       - Sweeps: docs/sweeps.md
       - Deploying a policy: docs/deploy.md

@@ -245,7 +245,7 @@ def test_onnx_export_standardizes_inside_the_graph(tmp_path: Path) -> None:
 def test_classic_loop_refuses_vector_only_settings(tmp_path: Path) -> None:
     from td3.training.run import train
 
-    for field, value in (("normalize_obs", True), ("expl_noise_max", 0.3), ("n_step", 3)):
+    for field, value in (("expl_noise_max", 0.3), ("n_step", 3)):  # normalize_obs: both loops have it
         with pytest.raises(ConfigError, match=f"{field}=.* needs the vectorized loop"):
             train("Pendulum-v1", TD3Config(**{field: value}), steps=10, out=tmp_path / field)
         assert not (tmp_path / field).exists()  # refused before anything is written

@@ -136,8 +136,9 @@ def test_buffer_arrays_round_trip_and_bad_indices_are_refused() -> None:
         HerReplay.from_arrays(bad, buf.relabel)
 
 
-def _train(tmp_path: Path, strategy: str, steps: int, name: str, **changes):
-    config = td3.preset(
+def _config(strategy: str = "future", **changes) -> td3.TD3Config:
+    """The her preset at the point's scale: 64-64 networks, rounds of 20 updates every 2 episodes."""
+    return td3.preset(
         "her",
         None,
         hidden_sizes=(64, 64),
@@ -147,7 +148,19 @@ def _train(tmp_path: Path, strategy: str, steps: int, name: str, **changes):
         batch_size=128,
         **{"buffer_size": 20_000, "eval_every": 1_000, **changes},
     )
+
+
+def _train(tmp_path: Path, strategy: str, steps: int, name: str, **changes):
+    config = _config(strategy, **changes)
     return td3.train(point_goal, config, steps=steps, seed=0, out=tmp_path / name, progress=False)
+
+
+@pytest.fixture(scope="module")
+def straight(tmp_path_factory):
+    """One uninterrupted 2000-step HER run, evaluated and checkpointed every 500 steps."""
+    return _train(
+        tmp_path_factory.mktemp("straight"), "future", 2_000, "run", checkpoint_every=500, eval_every=500
+    )
 
 
 def _success(run: Path) -> list[float]:
@@ -164,11 +177,9 @@ def test_her_learns_where_plain_td3_does_not(tmp_path) -> None:
     assert her[-1] >= 0.9 and max(plain) == 0.0
 
 
-def test_a_her_run_resumes_exactly_with_its_buffer_and_normalizer(tmp_path) -> None:
+def test_a_her_run_resumes_exactly_with_its_buffer_and_normalizer(straight, tmp_path) -> None:
     """Ctrl-C mid-episode at step 1530, resume: the same bits, eval.csv and episodes as one straight run.
     The checkpoint at 1500 holds the HER buffer's episodes and the normalizer's statistics."""
-    fields = dict(checkpoint_every=500, eval_every=500)
-    straight = _train(tmp_path, "future", 2_000, "straight", **fields)
     made = []
 
     def interrupted() -> gym.Env:
@@ -183,7 +194,7 @@ def test_a_her_run_resumes_exactly_with_its_buffer_and_normalizer(tmp_path) -> N
     assert all(np.array_equal(a, b) for a, b in leaves)
     assert resumed.state.obs_norm is not None and float(resumed.state.obs_norm.count) == 2_000 + 100
     for name in ("eval.csv", "episodes.csv"):
-        rows = [_drop_wall(r) for r in _rows(tmp_path / "straight" / name)]
+        rows = [_drop_wall(r) for r in _rows(straight.run_dir / name)]
         assert rows == [_drop_wall(r) for r in _rows(tmp_path / "cut" / name)]
 
 
@@ -196,18 +207,17 @@ def _drop_wall(row: dict[str, str]) -> dict[str, str]:
     return {k: v for k, v in row.items() if k != "wall_s"}
 
 
-def test_the_saved_policy_normalizes_as_training_did(tmp_path) -> None:
+def test_the_saved_policy_normalizes_as_training_did(straight) -> None:
     """td3.load's policy standardizes and clips with the run's statistics: replaying evaluation's seeds
     gives eval.csv's last success rate and mean return."""
-    _train(tmp_path, "future", 2_000, "run")
-    loaded = td3.load(tmp_path / "run")
+    loaded = td3.load(straight.run_dir)
     norm = loaded.policy.obs_norm
     assert norm is not None and norm.clip == 5.0 and float(norm.count) == 2_000 + 100  # 100 episodes' resets
     from td3.use.evaluate import evaluate
 
     envs = [make_env(point_goal) for _ in range(10)]
     scores = evaluate(loaded.policy.normalized, envs, 10, seed=100)  # the run's seed 0 + 100
-    last = _rows(tmp_path / "run" / "eval.csv")[-1]
+    last = _rows(straight.run_dir / "eval.csv")[-1]
     assert float(last["success_rate"]) == pytest.approx(float(np.mean(scores.success)))
     assert float(last["return_mean"]) == pytest.approx(float(scores.returns.mean()), abs=1e-4)
     assert (scores.lengths == LIMIT).all()
@@ -306,7 +316,7 @@ def test_the_her_preset_is_plappert_et_al_on_td3s_update() -> None:
 def two_seeds(tmp_path_factory) -> list[Path]:
     """Two seeds of a short HER run on the point, evaluated every 500 steps."""
     out = tmp_path_factory.mktemp("her")
-    config = _train(out, "future", 500, "probe").agent.config.replace(eval_every=500)
+    config = _config(eval_every=500)
     runs = []
     for seed in (0, 1):
         td3.train(point_goal, config, steps=1_500, seed=seed, out=out / f"s{seed}", progress=False)

@@ -136,3 +136,33 @@ def test_missing_gymnasium_robotics_names_the_install(monkeypatch: pytest.Monkey
     monkeypatch.setitem(sys.modules, "gymnasium_robotics", None)  # import raises ModuleNotFoundError
     with pytest.raises(EnvError, match=r"pip install -e '\.\[robotics\]'"):
         load_robotics()
+
+
+@needs_robotics
+@pytest.mark.needs_render
+@pytest.mark.filterwarnings(r"ignore:os\.fork\(\) was called:RuntimeWarning")  # imageio's ffmpeg
+def test_td3_trains_evaluates_and_films_fetch_reach_by_its_id(tmp_path) -> None:
+    """`td3 train FetchReach-v4 --preset her` end to end, small: the run records the flat layout and
+    logs the success rate; td3 eval replays evaluation's success; td3 video films the arm."""
+    import imageio.v2 as imageio
+
+    import td3
+    from td3.use.evaluate import evaluate_run
+    from td3.use.video import record_video
+
+    config = td3.preset("her", "FetchReach-v4", hidden_sizes=(32, 32), buffer_size=5_000, eval_every=400)
+    td3.train("FetchReach-v4", config, steps=400, seed=0, out=tmp_path / "run", progress=False)
+    record = td3.load(tmp_path / "run").record
+    assert record["spaces"]["obs_keys"] == [["achieved_goal", 3], ["desired_goal", 3], ["observation", 10]]
+    assert record["spaces"]["goal"] == {"achieved": [0, 3], "desired": [3, 6]}
+    last = (tmp_path / "run" / "eval.csv").read_text().splitlines()[-1].split(",")
+    (returns, lengths, success), step = evaluate_run(tmp_path / "run", episodes=10, seed=100)
+    assert step == 400 and (lengths == 50).all() and set(success.tolist()) <= {0.0, 1.0}
+    assert float(last[-1]) == success.mean() and float(last[1]) == pytest.approx(returns.mean())
+    video = record_video(
+        tmp_path / "run", tmp_path / "reach.mp4", width=160, height=120, max_steps=10, quiet=True
+    )
+    with imageio.get_reader(video, format="FFMPEG") as reader:
+        frames = np.stack([reader.get_data(i) for i in range(reader.count_frames())])
+    assert frames.shape[1:] == (120, 160, 3) and len(frames) == 11  # the reset frame and 10 steps
+    assert frames.std() > 5  # a scene, not a blank frame

@@ -189,3 +189,20 @@ def test_td7_settings_need_the_td7_algorithm_and_td7_refuses_what_it_lacks() -> 
     with pytest.raises(ConfigError, match="num_critics=1 is not part of td7"):
         preset("td7", num_critics=1)
     assert preset("td7").algorithm == "td7" and preset("td7").start_steps == 25_000
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"hidden_sizes": (400, 300)}, r"two hidden layers of one width .*got 400,300"),
+        ({"hidden_sizes": (256, 256, 256)}, r"two hidden layers of one width .*got 256,256,256"),
+        ({"actor_hidden_sizes": (128, 128)}, "leave actor_hidden_sizes and critic_hidden_sizes empty"),
+        ({"critic_hidden_sizes": (512, 512)}, "leave actor_hidden_sizes and critic_hidden_sizes empty"),
+    ],
+)
+def test_td7_refuses_widths_its_networks_cannot_build(changes, message) -> None:
+    """TD7's networks read one width; 400,300 or uneven actor and critic widths would be built as
+    400-400 or ignored, so they are refused in one line."""
+    with pytest.raises(ConfigError, match=message):
+        preset("td7", **changes)
+    assert preset("td7", hidden_sizes=(400, 400)).hidden_sizes == (400, 400)  # one width: honoured

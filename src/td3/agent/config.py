@@ -390,8 +390,13 @@ def _check_td7(c: TD3Config, need: Any) -> None:
         f"checkpoint_reset_weight must be in (0, 1], got {c.checkpoint_reset_weight}",
     )
     need(
-        len(c.hidden_sizes) == 2,
-        f"td7's networks have two hidden layers: hidden_sizes=256,256, got {c.hidden_sizes}",
+        len(c.hidden_sizes) == 2 and c.hidden_sizes[0] == c.hidden_sizes[1],
+        "td7's actor and critics have two hidden layers of one width (TD7's architecture): "
+        f"hidden_sizes=W,W such as 256,256, got {','.join(map(str, c.hidden_sizes))}",
+    )
+    need(
+        not (c.actor_hidden_sizes or c.critic_hidden_sizes),
+        "td7's actor and critics share hidden_sizes: leave actor_hidden_sizes and critic_hidden_sizes empty",
     )
     unsupported = {
         "num_critics": 2,

@@ -335,6 +335,9 @@ def plot_runs(
                 run.wall_s = run.wall_s[keep] if run.wall_s is not None else None
             runs.append(run)
     curves = [(wall_curve if x == "wall" else curve)(g) for g in group_runs(runs, per_seed)]
+    if metric == "success":  # a rate: its band is drawn within [0, 1]
+        for c in curves:
+            c.low, c.high = np.clip(c.low, 0.0, 1.0), np.clip(c.high, 0.0, 1.0)
     per_unit, unit = wall_unit(max(float(c.steps[-1]) for c in curves)) if x == "wall" else (1.0, "")
 
     fig = Figure(figsize=(8, 5), dpi=150, layout="constrained")
