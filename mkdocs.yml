@@ -22,6 +22,10 @@ markdown_extensions:
   - tables
   - admonition
   - pymdownx.superfences
+  - pymdownx.snippets:  # the tutorial's code, included from src/ by its `--8<-- [start:NAME]` markers
+      base_path: ["."]
+      check_paths: true  # a missing file or section fails the build
+      dedent_subsections: true
   - toc:
       permalink: true
       slugify: !!python/object/apply:pymdownx.slugs.slugify {kwds: {case: lower}}  # GitHub's anchors
@@ -42,6 +46,8 @@ plugins:
 nav:
   - Home: README.md
   - Guides:
+      - "Teach the ant to walk: TD3 in 15 steps": docs/tutorial.md
+      - Which preset when: docs/presets.md
       - TD7: docs/td7.md
       - Robot arms and HER: docs/her.md
       - The vectorized loop: docs/vector.md

@@ -137,11 +137,13 @@ def test_buffer_arrays_round_trip_and_bad_indices_are_refused() -> None:
 
 
 def _config(strategy: str = "future", **changes) -> td3.TD3Config:
-    """The her preset at the point's scale: 64-64 networks, rounds of 20 updates every 2 episodes."""
+    """The her preset at the point's scale: 64-64 networks, rounds of 20 updates every 2 episodes, and
+    targets at tau 0.05, which on a 20-step task learn in the few thousand steps a test can afford."""
     return td3.preset(
         "her",
         None,
         hidden_sizes=(64, 64),
+        tau=0.05,
         her_strategy=strategy,
         update_every=40,
         updates_per_round=20,
@@ -296,8 +298,11 @@ def test_the_her_preset_is_plappert_et_al_on_td3s_update() -> None:
         1e-3,
         256,
         0.98,
-        0.05,
+        0.00256,
     )
+    # Plappert et al.'s polyak 0.95 once per cycle of 40 updates: the same decay over a cycle's 20 target
+    # updates (steps 14-15 run at every second update)
+    assert (1 - c.tau) ** (c.round_updates // c.policy_delay) == pytest.approx(0.95, abs=5e-4)
     assert (c.update_every, c.round_updates, c.her_strategy, c.her_k, c.obs_clip) == (
         100,
         40,
@@ -309,6 +314,7 @@ def test_the_her_preset_is_plappert_et_al_on_td3s_update() -> None:
     assert td3.preset("her", "FetchReach-v4").eval_every == 1_000 and c.eval_every == 5_000
     ddpg = td3.preset("her-ddpg", "FetchPush-v4")
     assert (ddpg.num_critics, ddpg.policy_noise, ddpg.policy_delay) == (1, 0.0, 1)
+    assert (1 - ddpg.tau) ** ddpg.round_updates == pytest.approx(0.95, abs=5e-4)  # 40 target updates a cycle
     assert json.loads(json.dumps(c.to_dict()))["her_strategy"] == "future"
 
 

@@ -461,7 +461,9 @@ _HER_RECIPE: dict[str, Any] = dict(
     batch_size=256,
     buffer_size=1_000_000,
     gamma=0.98,  # 1 - 1/T for 50-step episodes
-    tau=0.05,  # their polyak 0.95; they apply it once per cycle, TD3's steps 14-15 every delayed update
+    # Their polyak 0.95 once per cycle of 40 updates, spread over TD3's 20 delayed updates (steps 14-15)
+    # of a cycle: 1 - 0.95 ** (1 / 20). The targets trail by as many env steps as theirs do.
+    tau=0.00256,
     action_l2=1.0,
     clip_target=True,  # the target in [-1/(1-gamma), 0]
     expl_noise=0.2,
@@ -494,7 +496,8 @@ _PRESETS: dict[str, dict[str, Any]] = {
     # Goal-conditioned tasks with sparse rewards (Fetch, Panda): TD3 + HER with Plappert et al.'s recipe.
     "her": dict(_HER_RECIPE),
     # Plappert et al.'s own algorithm, DDPG + HER: the same recipe with td3's DDPG switches.
-    "her-ddpg": dict(_HER_RECIPE, num_critics=1, policy_noise=0.0, policy_delay=1),
+    # Without the delay the targets move at all 40 updates of a cycle: tau = 1 - 0.95 ** (1 / 40).
+    "her-ddpg": dict(_HER_RECIPE, num_critics=1, policy_noise=0.0, policy_delay=1, tau=0.00128),
     # FastTD3 (Seo et al. 2025) on MuJoCo Playground's DM Control Suite tasks, its published settings
     # (its CheetahRun config, which its authors give for DM Control tasks in general): 1024 envs, 2
     # updates per step of all envs, batch 32768, C51 critics with 101 atoms on [-500, 500], 3-step

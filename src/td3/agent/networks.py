@@ -132,6 +132,7 @@ class MLP(nn.Module):
         return Linear(self.out_features, self.matmul_dtype)(x)
 
 
+# --8<-- [start:actor]
 class Actor(nn.Module):
     """pi_phi(s) in [-1, 1]^act_dim (tanh output); the env wrapper maps it to the env's bounds."""
 
@@ -142,6 +143,7 @@ class Actor(nn.Module):
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
         return jnp.tanh(MLP(self.hidden_sizes, self.act_dim, self.matmul_dtype)(obs))
+        # --8<-- [end:actor]
 
 
 def act_on_host(actor: dict, obs: np.ndarray) -> np.ndarray:
@@ -173,6 +175,7 @@ def ensemble(module: type[nn.Module], size: int) -> type[nn.Module]:
     )
 
 
+# --8<-- [start:critics]
 class Critics(nn.Module):
     """``num_critics`` independent Q(s, a) networks, evaluated as one batched module.
 
@@ -190,3 +193,4 @@ class Critics(nn.Module):
         critics = ensemble(MLP, self.num_critics)(self.hidden_sizes, self.outputs, self.matmul_dtype)
         out = critics(jnp.concatenate([obs, action], -1))
         return out[..., 0] if self.outputs == 1 else out
+        # --8<-- [end:critics]

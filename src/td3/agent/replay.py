@@ -92,6 +92,7 @@ class ReplayBuffer:
         self.pos = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
+    # --8<-- [start:sample]
     def sample(self, rng: np.random.Generator, batch_size: int, rounds: int | None = None) -> Batch:
         """Step 4: a mini-batch drawn uniformly, with replacement, from what is stored.
 
@@ -99,6 +100,7 @@ class ReplayBuffer:
         """
         idx = rng.integers(0, self.size, size=batch_size if rounds is None else (rounds, batch_size))
         return self.gather(idx)
+        # --8<-- [end:sample]
 
     @property
     def sampleable(self) -> int:

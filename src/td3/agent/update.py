@@ -98,6 +98,7 @@ class TD3(struct.PyTreeNode):
 
     def init(self, key: jax.Array) -> TrainState:
         """Step 2 and 3: actor, critics, and target copies of each."""
+        # --8<-- [start:init]
         actor_key, critic_key, noise_key = jax.random.split(key, 3)
         obs = jnp.zeros((1, self.obs_dim), jnp.float32)
         act = jnp.zeros((1, self.act_dim), jnp.float32)
@@ -116,6 +117,7 @@ class TD3(struct.PyTreeNode):
             if self.config.normalize_obs
             else None,
         )
+        # --8<-- [end:init]
 
     def act(self, actor: Params, obs: jax.Array) -> jax.Array:
         """The deterministic policy pi_phi(s), in [-1, 1], of observations as the networks see them."""
@@ -157,6 +159,7 @@ class TD3(struct.PyTreeNode):
     def target(self, state: TrainState, batch: Batch, noise_key: jax.Array) -> jax.Array:
         """Steps 5-9: the Bellman target y for every row of the batch (no gradient flows through it)."""
         c = self.config
+        # --8<-- [start:target]
         next_action = self.act(state.actor_target, batch.next_obs)  # step 5: a' = pi_phi'(s')
         noise = c.policy_noise * jax.random.normal(noise_key, next_action.shape)  # step 6: per row and dim
         noise = jnp.clip(noise, -c.noise_clip, c.noise_clip)
@@ -176,6 +179,7 @@ class TD3(struct.PyTreeNode):
         if c.clip_target:  # rewards in [-1, 0]: no return lies outside [-1/(1-gamma), 0] (Plappert et al.)
             y = jnp.clip(y, -1.0 / (1.0 - c.gamma), 0.0)
         return jax.lax.stop_gradient(y)
+        # --8<-- [end:target]
 
     def update(self, state: TrainState, batch: Batch) -> tuple[TrainState, dict[str, jax.Array]]:
         """One critic update, and on every policy_delay-th call one actor and target update."""
@@ -185,6 +189,7 @@ class TD3(struct.PyTreeNode):
         key, noise_key = jax.random.split(state.key)
         y = self.target(state, batch, noise_key)  # steps 5-9
 
+        # --8<-- [start:critic]
         def critic_loss(critic: Params) -> tuple[jax.Array, jax.Array]:
             out = cast(jax.Array, self.critic_net().apply(critic, batch.obs, batch.action))  # step 10
             if c.critic_atoms:  # the sum of the critics' cross-entropies to the projected target
@@ -196,7 +201,9 @@ class TD3(struct.PyTreeNode):
         updates, critic_opt = self.critic_tx.update(grads, state.critic_opt, state.critic)  # step 12
         critic = optax.apply_updates(state.critic, updates)
         step = state.step + 1
+        # --8<-- [end:critic]
 
+        # --8<-- [start:delayed]
         def delayed(_: None) -> tuple[Params, optax.OptState, Params, Params, jax.Array]:
             def actor_loss(actor: Params) -> jax.Array:
                 action = self.act(actor, batch.obs)
@@ -219,6 +226,7 @@ class TD3(struct.PyTreeNode):
         actor, actor_opt, actor_target, critic_target, loss_pi = jax.lax.cond(
             step % c.policy_delay == 0, delayed, hold, None
         )
+        # --8<-- [end:delayed]
         new_state = state.replace(
             actor=actor,
             critic=critic,
