@@ -48,6 +48,7 @@ nav:
   - Guides:
       - "Teach the ant to walk: TD3 in 15 steps": docs/tutorial.md
       - Which preset when: docs/presets.md
+      - Using td3: docs/guide.md
       - TD7: docs/td7.md
       - Robot arms and HER: docs/her.md
       - The vectorized loop: docs/vector.md
@@ -57,6 +58,7 @@ nav:
       - Results: docs/results.md
       - Speed: docs/speed.md
       - Tests: docs/tests.md
+      - The code: docs/layout.md
   - API reference:
       - Training: docs/api/training.md
       - Config and presets: docs/api/config.md

@@ -28,7 +28,7 @@ def test_needs_render():
 
 @pytest.fixture
 def cases(pytester: pytest.Pytester, monkeypatch: pytest.MonkeyPatch) -> pytest.Pytester:
-    pytester.makeconftest((Path(__file__).parent / "conftest.py").read_text())
+    pytester.makeconftest((Path(__file__).parents[1] / "conftest.py").read_text())
     pytester.makepyfile(test_cases=CASES)
     monkeypatch.setenv("MUJOCO_GL", "glfw")  # a backend whose absence is certain here: no display
     monkeypatch.delenv("DISPLAY", raising=False)

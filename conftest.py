@@ -1,4 +1,12 @@
-"""Tests that need what pip cannot install (a system GL library) or an optional extra.
+"""The test session's set-up, for tests/ and for the code examples of README.md and docs/.
+
+The examples: every ```python block of README.md and docs/*.md is a test (pytest-markdown-docs, with
+``--markdown-docs`` in pyproject.toml's addopts). Each runs on its own, in a fresh namespace, from an empty
+folder of its own, as a reader pastes it after the README's install line. An example that uses an optional
+extra gets that extra's ``needs_module`` mark (``_EXAMPLE_NEEDS``), so it is skipped where the extra is
+missing, like the tests below; one that starts Ray joins the Ray tests' worker.
+
+Tests that need what pip cannot install (a system GL library) or an optional extra.
 
 Mark them ``@pytest.mark.needs_render`` or ``@pytest.mark.needs_module("name", "pip install ...")``.
 Where the piece is missing they are skipped with a reason that says what to install (``pytest -rs``
@@ -12,10 +20,15 @@ from __future__ import annotations
 import importlib.util
 import os
 import sys
+from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, os.path.dirname(__file__))
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "tests"))  # the tests' helper modules
+
+# Not tests: the site's MkDocs hooks (they import mkdocs) and the files the tests read.
+collect_ignore = ["docs/hooks.py"]
+collect_ignore_glob = ["tests/fixtures/*"]
 
 REQUIRE_ALL = "TD3_REQUIRE_ALL"
 CACHE = "JAX_COMPILATION_CACHE_DIR"
@@ -63,10 +76,40 @@ def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
     return max(1, min(4, cores))
 
 
+# What a README or docs example needs beyond the core install, told by what its code uses.
+_EXAMPLE_NEEDS = (
+    ("onnxruntime", "onnxruntime", 'the extra: pip install -e ".[export]"'),
+    ("td3.sweep(", "ray", 'the extra: pip install -e ".[sweep]"'),
+    ("Fetch", "gymnasium_robotics", 'the extra: pip install -e ".[robotics]"'),
+    ("compare(", "rliable", 'the extra: pip install -e ".[compare]"'),
+)
+
+
+def is_example(item: pytest.Item) -> bool:
+    """Whether ``item`` is a code example of README.md or docs/ (pytest-markdown-docs' item)."""
+    return type(item).__name__ == "MarkdownInlinePythonItem"
+
+
+@pytest.hookimpl(tryfirst=True)  # before pytest-xdist reads the xdist_group marks
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """The Ray tests first: they are one group on one worker and the longest chain of the suite, so the
-    other workers take the rest meanwhile instead of waiting for them at the end."""
+    """The examples' marks; then the Ray tests first: they are one group on one worker and the longest
+    chain of the suite, so the other workers take the rest meanwhile instead of waiting for them."""
+    for item in items:
+        if is_example(item):
+            code = str(getattr(item, "code", ""))
+            for needle, module, install in _EXAMPLE_NEEDS:
+                if needle in code:
+                    item.add_marker(pytest.mark.needs_module(module, install))
+            if "td3.sweep(" in code:
+                item.add_marker(pytest.mark.xdist_group("ray"))
     items.sort(key=lambda item: item.get_closest_marker("xdist_group") is None)
+
+
+@pytest.fixture(autouse=True)
+def _examples_run_in_an_empty_folder(request: pytest.FixtureRequest, tmp_path: Path, monkeypatch) -> None:
+    """A README or docs example runs in an empty folder of its own, as a reader's would."""
+    if is_example(request.node):
+        monkeypatch.chdir(tmp_path)
 
 
 def missing(item: pytest.Item) -> str | None:
