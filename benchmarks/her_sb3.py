@@ -11,15 +11,16 @@ the evaluations).
 
 Matched to the preset: TD3 with ``HerReplayBuffer`` (``future``, k = 4) and ``MultiInputPolicy`` (the
 Dict observation's three keys concatenated, as td3 flattens them); 3 x 256 ReLU actor and critics; Adam
-lr 1e-3 for both; batch 256; buffer 1e6; gamma 0.98; tau 0.05 (applied on the delayed updates, as td3
-does); target smoothing 0.2 clipped at 0.5; policy delay 2; Gaussian exploration N(0, 0.2) on the
-[-1, 1] action; rounds of 40 updates every 100 env steps (2 episodes of 50); observation normalization
-by ``VecNormalize`` (running mean and std of each Dict key, clipped at 5, rewards left alone; the
-buffer keeps raw observations, so HER relabels and ``compute_reward`` sees raw goals, and batches are
-normalized with the current statistics when sampled); evaluation of 10 deterministic episodes every
-5000 env steps, episode i reset with seed + 100 + i, observations normalized with the training
-statistics frozen (what a ``VecNormalize`` with ``training=False, norm_reward=False`` does), success =
-``info["is_success"]`` at the last step, run after that step's round of updates, as td3 runs it.
+lr 1e-3 for both; batch 256; buffer 1e6; gamma 0.98; tau 0.00256 (applied on the delayed updates, as td3
+does: Plappert et al.'s 0.95 per cycle of 40 updates); target smoothing 0.2 clipped at 0.5; policy delay
+2; Gaussian exploration N(0, 0.2) on the [-1, 1] action; rounds of 40 updates every 100 env steps (2
+episodes of 50); observation normalization by ``VecNormalize`` (running mean and std of each Dict key,
+clipped at 5, rewards left alone; the buffer keeps raw observations, so HER relabels and
+``compute_reward`` sees raw goals, and batches are normalized with the current statistics when sampled);
+evaluation of 10 deterministic episodes every 5000 env steps, episode i reset with seed + 100 + i,
+observations normalized with the training statistics frozen (what a ``VecNormalize`` with
+``training=False, norm_reward=False`` does), success = ``info["is_success"]`` at the last step, run after
+that step's round of updates, as td3 runs it.
 
 Departures (so the comparison is each library's TD3 + HER with the closest settings, not one algorithm):
 
@@ -33,7 +34,6 @@ Departures (so the comparison is each library's TD3 + HER with the closest setti
   episodes where td3 explores with its (untrained) actor from the first step;
 - normalization statistics are updated at every env step (td3: with each finished episode), with
   VecNormalize's epsilon 1e-8, and relabelled goals are normalized with the desired goals' statistics;
-- HER's ``future`` is inclusive in SB3 (the transition's own achieved goal can be drawn).
 """
 
 from __future__ import annotations
@@ -154,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
         buffer_size=1_000_000,
         learning_starts=LEARNING_STARTS,
         batch_size=256,
-        tau=0.05,
+        tau=0.00256,  # td3's her preset: (1 - tau) ** 20 delayed updates = 0.95 a cycle
         gamma=0.98,
         train_freq=(ROUND, "step"),
         gradient_steps=40,
