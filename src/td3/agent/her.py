@@ -76,20 +76,13 @@ class HerReplay(ReplayBuffer):
         """Transitions of finished episodes still stored: only they are sampled."""
         return max(0, self.closed - (self.added - self.size))
 
-    def add(
-        self,
-        obs: np.ndarray,
-        action: np.ndarray,
-        reward: float,
-        next_obs: np.ndarray,
-        terminated: bool,
-        truncated: bool = False,
-    ) -> None:
-        """ReplayBuffer.add; at an episode's end, every transition of it learns where the episode ends."""
+    def add(self, *transition: Any, **flags: Any) -> None:
+        """ReplayBuffer.add (same arguments); at an episode's end, every transition of it learns where the
+        episode ends."""
         a, i = self.added, self.pos
-        super().add(obs, action, reward, next_obs, terminated, truncated)
+        super().add(*transition, **flags)
         self.ep_start[i] = self.closed  # episodes are contiguous: this one began after the last to end
-        if terminated or truncated:
+        if not self._episode_open:  # this transition ended its episode (terminated or truncated)
             self.ep_end[np.arange(self.closed, a + 1) % self.capacity] = a
             self.closed = a + 1
 
