@@ -42,7 +42,8 @@ def reward_fn(env: gym.Env, spaces: dict[str, Any]) -> RewardFn:
     size = goal["achieved"][1] - goal["achieved"][0]
 
     def reward(achieved: np.ndarray, desired: np.ndarray) -> np.ndarray:
-        infos = np.array([{} for _ in range(len(achieved))], dtype=object)
+        infos = np.empty(len(achieved), dtype=object)
+        infos[:] = [{}] * len(achieved)  # one shared empty dict a row: Fetch and Panda read none
         return np.asarray(compute(achieved, desired, infos), np.float32)
 
     probe = np.zeros((2, size), np.float32)
