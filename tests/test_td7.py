@@ -194,15 +194,19 @@ def test_td7_settings_need_the_td7_algorithm_and_td7_refuses_what_it_lacks() -> 
 @pytest.mark.parametrize(
     ("changes", "message"),
     [
-        ({"hidden_sizes": (400, 300)}, r"two hidden layers of one width .*got 400,300"),
-        ({"hidden_sizes": (256, 256, 256)}, r"two hidden layers of one width .*got 256,256,256"),
-        ({"actor_hidden_sizes": (128, 128)}, "leave actor_hidden_sizes and critic_hidden_sizes empty"),
-        ({"critic_hidden_sizes": (512, 512)}, "leave actor_hidden_sizes and critic_hidden_sizes empty"),
+        ({"hidden_sizes": (400, 300)}, r"one width .*hidden_sizes=W,W such as 256,256, got 400,300"),
+        ({"hidden_sizes": (256, 256, 256)}, r"one width .*hidden_sizes=W,W .*got 256,256,256"),
+        ({"actor_hidden_sizes": (512, 256)}, r"one width .*actor_hidden_sizes=W,W .*got 512,256"),
+        ({"critic_hidden_sizes": (256,)}, r"one width .*critic_hidden_sizes=W,W .*got 256"),
     ],
 )
 def test_td7_refuses_widths_its_networks_cannot_build(changes, message) -> None:
-    """TD7's networks read one width; 400,300 or uneven actor and critic widths would be built as
-    400-400 or ignored, so they are refused in one line."""
+    """TD7's networks read one width each; 400,300 or uneven widths would be built as 400-400, so they are
+    refused in one line; one width per network, the actor's apart from the critics', is honoured."""
     with pytest.raises(ConfigError, match=message):
         preset("td7", **changes)
-    assert preset("td7", hidden_sizes=(400, 400)).hidden_sizes == (400, 400)  # one width: honoured
+    config = preset("td7", actor_hidden_sizes=(128, 128), critic_hidden_sizes=(512, 512))
+    from td3.agent.td7 import TD7
+
+    agent = TD7(config, 5, 2)
+    assert (agent.actor_net.hidden, agent.critic_net.hidden) == (128, 512)

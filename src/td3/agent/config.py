@@ -389,15 +389,18 @@ def _check_td7(c: TD3Config, need: Any) -> None:
         0 < c.checkpoint_reset_weight <= 1,
         f"checkpoint_reset_weight must be in (0, 1], got {c.checkpoint_reset_weight}",
     )
-    need(
-        len(c.hidden_sizes) == 2 and c.hidden_sizes[0] == c.hidden_sizes[1],
-        "td7's actor and critics have two hidden layers of one width (TD7's architecture): "
-        f"hidden_sizes=W,W such as 256,256, got {','.join(map(str, c.hidden_sizes))}",
-    )
-    need(
-        not (c.actor_hidden_sizes or c.critic_hidden_sizes),
-        "td7's actor and critics share hidden_sizes: leave actor_hidden_sizes and critic_hidden_sizes empty",
-    )
+    # TD7's actor and critics each read one width (the authors' actor_hdim and critic_hdim): two hidden
+    # layers of it. Other shapes would be built as that width twice, so they are refused.
+    for name, sizes in (
+        ("hidden_sizes", c.hidden_sizes),
+        ("actor_hidden_sizes", c.actor_sizes),
+        ("critic_hidden_sizes", c.critic_sizes),
+    ):
+        need(
+            len(sizes) == 2 and sizes[0] == sizes[1],
+            "td7's actor and critics each have two hidden layers of one width (TD7's architecture): "
+            f"{name}=W,W such as 256,256, got {','.join(map(str, sizes))}",
+        )
     unsupported = {
         "num_critics": 2,
         "update_every": 1,
