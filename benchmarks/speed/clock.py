@@ -17,6 +17,11 @@ class StepClock(gym.Wrapper):
 
     ``barrier``, if given, is called at the ``first``-th return before the time is taken, so that
     parallel processes start their windows together.
+
+    It also notes, from step ``first`` on, when each episode's first ``step()`` is called
+    (``episode_starts``: steps made so far and ``perf_counter``). A learner that trains in bursts at
+    episode ends (td7, the authors' TD7) has run the previous episode's burst by then, so between two such
+    marks every env step was followed by its updates (``episode_window``).
     """
 
     def __init__(
@@ -26,9 +31,14 @@ class StepClock(gym.Wrapper):
         self.first, self.last, self.barrier = first, last, barrier
         self.calls = 0
         self.times: dict[int, tuple[float, float]] = {}
+        self.episode_starts: list[tuple[int, float]] = []
+        self._ended = False
 
     def step(self, action: Any) -> Any:
+        if self._ended and self.calls >= self.first:
+            self.episode_starts.append((self.calls, time.perf_counter()))
         out = self.env.step(action)
+        self._ended = bool(out[2] or out[3])
         self.calls += 1
         if self.calls == self.first and self.barrier is not None:
             self.barrier()
@@ -61,6 +71,25 @@ def window(clock: StepClock, first: int, last: int) -> dict[str, float]:
         "seconds": p2 - p1,
         "wall_start": w1,
         "wall_end": w2,
+    }
+
+
+def episode_window(clock: StepClock, first: int, last: int) -> dict[str, float]:
+    """The window from the first episode start at or after step ``first`` to the first at or after
+    ``last``: whole episodes, each with its burst of updates. Needs the run to go on past ``last`` into
+    the next episode."""
+    marks = clock.episode_starts
+    begin = next((m for m in marks if m[0] >= first), None)
+    end = next((m for m in marks if m[0] >= last), None)
+    if begin is None or end is None or end[0] <= begin[0]:
+        raise RuntimeError(
+            f"no whole episode between env steps {first} and {last} (made {clock.calls} steps)"
+        )
+    return {
+        "env_steps_per_s": (end[0] - begin[0]) / (end[1] - begin[1]),
+        "steps": end[0] - begin[0],
+        "seconds": end[1] - begin[1],
+        "episodes": sum(1 for m in marks if begin[0] <= m[0] < end[0]),
     }
 
 

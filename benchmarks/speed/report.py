@@ -22,9 +22,11 @@ from . import __doc__ as ABOUT
 from .limit import bench_env_alone, bench_limit, bench_update, env_spaces
 from .machine import machine, versions
 from .settings import BATCH, PEERS
+from .td7 import best_matmul_rate, td7_matmuls
 from .workers import SCRIPT, Variant, run_one, run_worker, spawned, td3_key
 
 INSTALL_HINT = 'pip install -e ".[bench]"'
+REFERENCE = "td7_ref"  # result key of the authors' TD7 code
 
 
 def fmt(x: float | None, unit: str = "", digits: int = 0) -> str:
@@ -96,6 +98,8 @@ def table(results: dict[str, Any], args: argparse.Namespace) -> str:
                     fmt(100 * r["train_fraction_" + key], " %", 1),
                 )
             )
+    if "td7" in r:
+        rows += td7_rows(r["td7"], r["train"], args)
     if "buffer" in r:
         b = r["buffer"]
         rows.append(
@@ -124,6 +128,55 @@ def table(results: dict[str, Any], args: argparse.Namespace) -> str:
     return "\n".join(lines)
 
 
+def td7_rows(t: dict[str, Any], train: dict[str, Any], args: argparse.Namespace) -> list[tuple[str, str]]:
+    lim = t["matmul_limit"]
+    rows = [
+        ("td7 matmul FLOPs per update (layer shapes)", fmt(t["matmul_flops_by_shapes"] / 1e9, " GFLOP", 3)),
+        *(
+            (f"float32 matmul rate {shape}, all cores", fmt(g, " GFLOP/s", 1))
+            for shape, g in lim["gflops"].items()
+        ),
+        ("float32 matmul limit (the best of those)", fmt(lim["best_gflops"], " GFLOP/s", 1)),
+    ]
+    for dtype in args.dtypes:
+        key = Variant(dtype, algorithm="td7").key
+        fig = t.get(key, {})
+        for where in ("one_core", "all_cores"):
+            u = fig.get(where, {})
+            value = (
+                f"{fmt(u['updates_per_s'], ' updates/s', 1)} ({fmt(u['ms_best'], ' ms', 2)})"
+                if "updates_per_s" in u
+                else u.get("error", "-")
+            )
+            rows.append((f"td7 update alone ({dtype}), {where.replace('_', ' ')}", value))
+        if "xla_flops" in fig.get("all_cores", {}):
+            rows.append(
+                (f"  XLA's FLOP count ({dtype})", fmt(fig["all_cores"]["xla_flops"] / 1e9, " GFLOP", 3))
+            )
+        if "all_over_one_core" in fig:
+            rows.append(("  all cores / one core", fmt(fig["all_over_one_core"], "x", 2)))
+        if "fraction_of_limit" in fig:
+            rows.append(
+                (
+                    f"  update's matmuls ({dtype}), fraction of the float32 limit",
+                    fmt(100 * fig["fraction_of_limit"], " %", 1),
+                )
+            )
+        if "loop_fraction_of_update" in fig:
+            rows.append(
+                (
+                    f"  td7 training loop ({dtype}), fraction of its update alone",
+                    fmt(100 * fig["loop_fraction_of_update"], " %", 1),
+                )
+            )
+        ratio = train.get(key, {}).get(f"ratio_{REFERENCE}")
+        if ratio is not None:
+            rows.append(
+                (f"ratio td7 ({dtype}) / the authors' TD7, median of within-round ratios", fmt(ratio, "x", 2))
+            )
+    return rows
+
+
 def training_rounds(args: argparse.Namespace, log: Callable[[str], None]) -> dict[str, Any]:
     """Every library's training run once per round, in an order rotated each round; medians and ratios.
 
@@ -142,6 +195,8 @@ def training_rounds(args: argparse.Namespace, log: Callable[[str], None]) -> dic
     variant_of = {v.key: v for v in args.variants}
     names = {key: f"{v.label} training run" for key, v in variant_of.items()}
     names.update({lib: f"{name} training run" for lib, name in PEERS.items() if lib not in train})
+    if args.td7_reference is not None:
+        names[REFERENCE] = "the authors' TD7 (sfujim/TD7, PyTorch) training run"
     order = list(names)
     rounds: list[dict[str, dict[str, Any]]] = []
     for i in range(args.rounds):
@@ -149,7 +204,8 @@ def training_rounds(args: argparse.Namespace, log: Callable[[str], None]) -> dic
         for lib in order[i % len(order) :] + order[: i % len(order)]:
             log(f"round {i + 1}/{args.rounds}: {names[lib]}")
             v = variant_of.get(lib)
-            done[lib] = run_one("td3", args, variant=v) if v else run_one(lib, args)
+            kind = "td7_ref" if lib == REFERENCE else lib
+            done[lib] = run_one("td3", args, variant=v) if v else run_one(kind, args)
         rounds.append(done)
     for lib in names:
         ok = [r[lib] for r in rounds if "env_steps_per_s" in r[lib]]
@@ -159,7 +215,7 @@ def training_rounds(args: argparse.Namespace, log: Callable[[str], None]) -> dic
         ok.sort(key=lambda res: res["env_steps_per_s"])
         train[lib] = {**ok[(len(ok) - 1) // 2], "rounds": [r[lib].get("env_steps_per_s") for r in rounds]}
     for key in variant_of:
-        for lib in PEERS:
+        for lib in (*PEERS, REFERENCE):
             ratios = [
                 r[key]["env_steps_per_s"] / r[lib]["env_steps_per_s"]
                 for r in rounds
@@ -207,6 +263,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="also train td3's td7 preset (each dtype; its updates run in bursts at episode ends, so give "
         "--steps of a few episodes, e.g. 3000)",
     )
+    p.add_argument(
+        "--td7-reference",
+        type=Path,
+        metavar="DIR",
+        help="with --td7: also train the authors' TD7 (a folder holding sfujim/TD7's TD7.py and buffer.py; "
+        "needs torch) in every round",
+    )
     p.add_argument("--json", type=Path, help="also write the figures as JSON here")
     p.add_argument("--algorithm", default="td3", help=argparse.SUPPRESS)  # internal: a worker's learner
     for hidden in ("--worker", "--result", "--barrier", "--dtype"):  # internal: a subprocess's job
@@ -232,7 +295,41 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         args.variants += [Variant(d, args.update_every, schedule == "overlap") for d in args.dtypes]
     if args.td7:
         args.variants += [Variant(d, algorithm="td7") for d in args.dtypes]
+    if args.td7_reference is not None:
+        if not args.td7:
+            p.error("--td7-reference goes with --td7")
+        if not (args.td7_reference / "TD7.py").is_file() or not (args.td7_reference / "buffer.py").is_file():
+            p.error(f"--td7-reference {args.td7_reference}: no TD7.py and buffer.py there (sfujim/TD7)")
+        if util.find_spec("torch") is None:
+            p.error(f"--td7-reference needs torch: {INSTALL_HINT}")
+        args.td7_reference = args.td7_reference.resolve()
     return args
+
+
+def td7_figures(
+    args: argparse.Namespace, obs_dim: int, act_dim: int, train: dict[str, Any], log: Callable[[str], None]
+) -> dict[str, Any]:
+    """td7's update alone on one core and on all, against the matmul limit; the loop against the update."""
+    flops = sum(m.flops for m in td7_matmuls(obs_dim, act_dim))
+    log("float32 matmul rate, large square matrices, all cores")
+    out: dict[str, Any] = {"matmul_flops_by_shapes": flops, "matmul_limit": best_matmul_rate("float32")}
+    best = out["matmul_limit"]["best_gflops"] * 1e9
+    for dtype in args.dtypes:
+        v = Variant(dtype, algorithm="td7")
+        log(f"td7 update alone ({dtype}): one core, then all")
+        one = run_one("td7_update", args, cpu=0, single_thread=True, variant=v)
+        every = run_one("td7_update", args, variant=v)
+        fig: dict[str, Any] = {"one_core": one, "all_cores": every}
+        if "updates_per_s" in every:
+            rate = every["updates_per_s"]
+            fig["fraction_of_limit"] = flops * rate / best
+            loop = train.get(v.key, {}).get("env_steps_per_s")
+            if loop:
+                fig["loop_fraction_of_update"] = loop / rate
+            if "updates_per_s" in one:
+                fig["all_over_one_core"] = rate / one["updates_per_s"]
+        out[v.key] = fig
+    return out
 
 
 def parallel_seeds(
@@ -305,6 +402,9 @@ def main(argv: list[str] | None = None) -> int:
         )
         if rate:
             results["train_fraction_" + key] = rate / limit["limit_updates_per_s"]
+
+    if args.td7:
+        results["td7"] = td7_figures(args, obs_dim, act_dim, train, log)
 
     if args.buffer_rss:
         log("replay buffer RSS")

@@ -23,7 +23,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from .clock import Phases, StepClock, file_barrier, window
+from .clock import Phases, StepClock, episode_window, file_barrier, window
 from .settings import BATCH, BUFFER, EXPL_NOISE, HIDDEN, LR, PEERS, POLICY_DELAY
 
 SCRIPT = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "bench.py")
@@ -111,10 +111,16 @@ def worker_td3(
         overlap_updates=variant.overlap,
         algorithm=variant.algorithm,  # td7's other settings are its fields' defaults
     )
+    bursts = variant.algorithm == "td7"  # trains at episode ends: on into the next episode, see below
+    spec = gym.spec(env_id)
+    steps = ph.total + ((spec.max_episode_steps or 1000) + 1 if bursts else 0)
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="td3-bench-") as tmp:
-        td3.train(factory, config, steps=ph.total, seed=seed, out=Path(tmp) / "run", progress=False)
+        td3.train(factory, config, steps=steps, seed=seed, out=Path(tmp) / "run", progress=False)
     out = window(clocks[0], ph.first, ph.total)
+    if bursts:  # the rate over whole episodes, each followed by its burst (clock.episode_window)
+        out = {**out, "step_window_env_steps_per_s": out["env_steps_per_s"]}
+        out.update(episode_window(clocks[0], ph.first, ph.total))
     out["run_seconds"] = time.perf_counter() - t0
     return out
 
@@ -216,6 +222,15 @@ def run_worker(args: argparse.Namespace) -> None:
         barrier = file_barrier(args.barrier, args.parties, str(args.seed)) if args.barrier else None
         variant = Variant(args.dtype or "float32", args.update_every or 1, bool(args.overlap), args.algorithm)
         result = worker_td3(args.env, ph, args.seed, barrier, variant)
+    elif args.worker == "td7_update":
+        from .limit import env_spaces
+        from .td7 import worker_td7_update
+
+        result = worker_td7_update(*env_spaces(args.env), args.dtype or "float32", args.updates)
+    elif args.worker == "td7_ref":
+        from .td7 import worker_td7_reference
+
+        result = worker_td7_reference(args.env, ph, args.seed, args.td7_reference)
     elif args.worker in PEERS:
         result = worker_peer(args.worker, args.env, ph, args.seed)
     else:
@@ -245,6 +260,10 @@ def spawned(
         cmd += ["--barrier", barrier[0], "--parties", str(barrier[1])]
     if variant is not None:
         cmd += variant.cli()
+    if kind == "td7_update":
+        cmd += ["--updates", str(args.updates)]
+    if kind == "td7_ref":
+        cmd += ["--td7-reference", str(args.td7_reference)]
     env = dict(os.environ)
     if single_thread:
         env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + SINGLE_THREAD_XLA).strip()

@@ -20,6 +20,13 @@ import jax.numpy as jnp
 from td3.agent.networks import Linear
 
 
+def elu(x: jax.Array) -> jax.Array:
+    """ELU: x where x > 0, else exp(x) - 1 (torch's F.elu to float32 rounding). Written with exp rather
+    than expm1, which XLA's CPU backend evaluates more slowly: 4% of td7's update on one core (measured
+    on Ant-v5's sizes, benchmarks/bench.py --td7)."""
+    return jnp.where(x > 0, x, jnp.exp(jnp.minimum(x, 0.0)) - 1.0)
+
+
 def avg_l1_norm(x: jax.Array, eps: float = 1e-8) -> jax.Array:
     """x divided by the mean of its absolute values over the last axis (at least ``eps``):
     AvgL1Norm(x) = x / max(mean_i |x_i|, eps), so that every row's entries average 1 in magnitude."""
@@ -41,14 +48,14 @@ class Encoder(nn.Module):
 
     def zs(self, obs: jax.Array) -> jax.Array:
         """f(s): the state's embedding, AvgL1Norm-ed."""
-        x = nn.elu(self.zs1(obs))
-        x = nn.elu(self.zs2(x))
+        x = elu(self.zs1(obs))
+        x = elu(self.zs2(x))
         return avg_l1_norm(self.zs3(x))
 
     def zsa(self, zs: jax.Array, action: jax.Array) -> jax.Array:
         """g(z_s, a): the state-action embedding, a prediction of f(s')."""
-        x = nn.elu(self.zsa1(jnp.concatenate([zs, action], -1)))
-        x = nn.elu(self.zsa2(x))
+        x = elu(self.zsa1(jnp.concatenate([zs, action], -1)))
+        x = elu(self.zsa2(x))
         return self.zsa3(x)
 
     def __call__(self, obs: jax.Array, action: jax.Array) -> tuple[jax.Array, jax.Array]:

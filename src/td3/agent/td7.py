@@ -39,7 +39,7 @@ from td3.agent import lap
 from td3.agent.config import TD3Config
 from td3.agent.networks import Linear, ensemble
 from td3.agent.normalize import ObsNorm
-from td3.agent.sale import Encoder, avg_l1_norm, encoder_loss
+from td3.agent.sale import Encoder, avg_l1_norm, elu, encoder_loss
 from td3.agent.update import Batch
 
 Params = Any
@@ -101,8 +101,8 @@ class TD7Critic(nn.Module):
         if zs is not None:
             assert zsa is not None  # z_sa comes with z_s: both are SALE's
             x = jnp.concatenate([x, zsa, zs], -1)
-        x = nn.elu(Linear(self.hidden, self.matmul_dtype)(x))
-        x = nn.elu(Linear(self.hidden, self.matmul_dtype)(x))
+        x = elu(Linear(self.hidden, self.matmul_dtype)(x))
+        x = elu(Linear(self.hidden, self.matmul_dtype)(x))
         return Linear(1, self.matmul_dtype)(x)[..., 0]
 
 

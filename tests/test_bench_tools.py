@@ -1,0 +1,93 @@
+"""The benchmark's own arithmetic: td7's matmul count, the whole-episode window, the per-minute table."""
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "benchmarks"))
+sys.path.insert(0, str(ROOT / "scripts"))
+
+import per_minute  # noqa: E402
+from speed import clock  # noqa: E402
+from speed.td7 import td7_matmuls  # noqa: E402
+
+
+def test_td7_matmul_count_by_hand() -> None:
+    # Multiply-adds a row at Ant-v5's sizes (obs 105, act 8; widths 256; the critics' second layer reads
+    # 256 + 256 + 256 inputs), forward F of each network: f 105*256 + 2*256^2 = 157952, g 264*256 +
+    # 2*256^2 = 198656, actor 105*256 + 512*256 + 256^2 + 256*8 = 225536, a critic 113*256 + 768*256 +
+    # 256^2 + 256 = 291328. A trained layer adds its weight gradient (F) and, unless it reads the input,
+    # its input gradient (F); a fixed one a gradient passes through adds the input gradient only.
+    encoder = 157952 + (3 * 157952 - 105 * 256) + 3 * 198656  # f(s'); f trained; g trained into z_s
+    target = 157952 + 225536 + 198656 + 2 * 291328  # f, actor, g, both critics: forward
+    fixed = 157952 + 198656  # z_s, z_sa of the batch
+    critics = 2 * (3 * 291328 - 113 * 256)  # both trained
+    actor = (3 * 225536 - 105 * 256) + 2 * 198656 + 2 * 2 * 291328  # every second update
+    per_row = encoder + target + fixed + critics + actor / 2
+    assert per_row == 5_518_592
+    assert sum(m.flops for m in td7_matmuls(105, 8)) == 2 * 256 * per_row
+
+
+class _Episodes(gym.Env):
+    """Episodes of exactly ``length`` steps; one step advances the fake clock by one second."""
+
+    observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def __init__(self, length: int, now: list[float]) -> None:
+        self.length, self.now, self.t = length, now, 0
+
+    def reset(self, *, seed=None, options=None):
+        self.t = 0
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        self.now[0] += 1.0
+        return np.zeros(1, np.float32), 0.0, False, self.t == self.length, {}
+
+
+def test_episode_window_counts_whole_episodes_and_their_bursts(monkeypatch) -> None:
+    now = [0.0]
+    monkeypatch.setattr(clock.time, "perf_counter", lambda: now[0])
+    env = clock.StepClock(_Episodes(3, now), first=4, last=10)
+    env.reset()
+    for _ in range(14):
+        _, _, _, truncated, _ = env.step(np.zeros(1))
+        if truncated:
+            now[0] += 30.0  # the burst of updates at the episode's end, before the next reset
+            env.reset()
+    # Episodes start at steps 0, 3, 6, 9, 12: from 6 (the first at or after 4) to 12 (at or after 10),
+    # two whole episodes: 6 steps and 2 bursts, 6 + 60 seconds.
+    w = clock.episode_window(env, 4, 10)
+    assert (w["steps"], w["episodes"], w["seconds"]) == (6, 2, 66.0)
+    assert w["env_steps_per_s"] == 6 / 66.0
+
+
+def test_per_minute_counts_a_seed_that_never_got_there(tmp_path, monkeypatch, capsys) -> None:
+    for seed, rows in {"s0": [(0, 100), (5000, 3100)], "s1": [(0, 100), (10000, 2900)]}.items():
+        run = tmp_path / "results" / "runs" / seed
+        run.mkdir(parents=True)
+        lines = ["step,return_mean"] + [f"{s},{r}" for s, r in rows]
+        (run / "eval.csv").write_text("\n".join(lines) + "\n")
+    monkeypatch.setattr(per_minute, "ROOT", tmp_path)
+    monkeypatch.setattr(per_minute, "RUNS", {("Ant-v5", "td3"): ["runs/s0", "runs/s1"]})
+    bench = tmp_path / "bench.json"
+    bench.write_text(
+        json.dumps(
+            {"settings": {"env": "Ant-v5"}, "machine": {}, "train": {"td3": {"env_steps_per_s": 50.0}}}
+        )
+    )
+    out = tmp_path / "table.json"
+    assert per_minute.main([str(bench), "--json", str(out)]) == 0
+    row = json.loads(out.read_text())["rows"][0]
+    assert [s["steps"] for s in row["seeds"]] == [5000, None]
+    assert row["minutes"] == [5000 / 50.0 / 60, None]
+    # the median of (1.67 minutes, never) is never: half the seeds did not get there
+    assert per_minute.summary([5000 / 50.0 / 60, math.inf]) == "not reached [2, not reached]"
+    assert "5k, not by 10k" in capsys.readouterr().out
