@@ -58,7 +58,7 @@ def table(results: dict[str, Any], args: argparse.Namespace) -> str:
                 if len(per_round) > 1:
                     value += f" (range {fmt(min(per_round), '', 2)}-{fmt(max(per_round), 'x', 2)})"
                 rows.append((f"ratio {name} / {peer}, median of within-round ratios", value))
-    for dtype in args.dtypes:
+    for dtype in [] if args.train_only else args.dtypes:
         key, name = td3_key(dtype), Variant(dtype).label
         u, lim = r["update_" + key], r["limit_" + key]
         rate = u["updates_per_s"]
@@ -149,6 +149,16 @@ def td7_rows(t: dict[str, Any], train: dict[str, Any], args: argparse.Namespace)
                 else u.get("error", "-")
             )
             rows.append((f"td7 update alone ({dtype}), {where.replace('_', ' ')}", value))
+        for where in ("one_core", "all_cores"):
+            u = fig.get(where, {})
+            if "burst_ms_best" in u:
+                share = 100 * u["burst_outside_update_ms"] / u["burst_ms_best"]
+                rows.append(
+                    (
+                        f"  as a burst runs it ({where.replace('_', ' ')}: LAP on the host)",
+                        f"{fmt(u['burst_ms_best'], ' ms', 2)}, {fmt(share, ' %', 1)} outside the update",
+                    )
+                )
         if "xla_flops" in fig.get("all_cores", {}):
             rows.append(
                 (f"  XLA's FLOP count ({dtype})", fmt(fig["all_cores"]["xla_flops"] / 1e9, " GFLOP", 3))
@@ -270,6 +280,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="with --td7: also train the authors' TD7 (a folder holding sfujim/TD7's TD7.py and buffer.py; "
         "needs torch) in every round",
     )
+    p.add_argument(
+        "--train-only",
+        action="store_true",
+        help="only the training runs (no update-alone rates, matmul limits or td7 figures): what "
+        "scripts/per_minute.py reads",
+    )
     p.add_argument("--json", type=Path, help="also write the figures as JSON here")
     p.add_argument("--algorithm", default="td3", help=argparse.SUPPRESS)  # internal: a worker's learner
     for hidden in ("--worker", "--result", "--barrier", "--dtype"):  # internal: a subprocess's job
@@ -390,7 +406,7 @@ def main(argv: list[str] | None = None) -> int:
         for lib in PEERS:
             if f"ratio_{lib}" in train[variant.key]:
                 results[f"ratio_{variant.key}_{lib}"] = train[variant.key][f"ratio_{lib}"]
-    for dtype in args.dtypes:
+    for dtype in [] if args.train_only else args.dtypes:
         key = td3_key(dtype)
         rate = train[key].get("env_steps_per_s")
         log(f"td3 update-only rate ({dtype})")
@@ -403,7 +419,7 @@ def main(argv: list[str] | None = None) -> int:
         if rate:
             results["train_fraction_" + key] = rate / limit["limit_updates_per_s"]
 
-    if args.td7:
+    if args.td7 and not args.train_only:
         results["td7"] = td7_figures(args, obs_dim, act_dim, train, log)
 
     if args.buffer_rss:

@@ -8,6 +8,8 @@ shapes and XLA's count, the CPU's best float32 matmul rate as the limit, and the
   counts more.
 - ``worker_td7_update``: the jitted update with its state donated, on one device batch, ``n`` calls after
   warm-up, best of 5; run in a subprocess pinned to one core (and single-threaded XLA) or on every core.
+  Then the same as a burst runs it (LAP's batch drawn on the host from the sum tree, the update, its
+  priorities written back before the next draw): what a burst spends outside the update's compute.
 - ``best_matmul_rate``: the best of large square float32 matmuls (1024 and 2048) and the 256-row chain
   of the update's widest shape, all cores: the rate no schedule of these matmuls can beat here.
 - ``worker_td7_reference``: the authors' TD7 (sfujim/TD7: ``TD7.py`` and ``buffer.py`` imported from the
@@ -125,13 +127,44 @@ def worker_td7_update(obs_dim: int, act_dim: int, dtype: str, n: int) -> dict[st
             state = update(state, batch)[0]
         jax.block_until_ready(state)
         times.append((time.perf_counter() - t0) / n)
+    # The same updates as a burst runs them (td3.training.td7): each batch drawn from LAP's sum tree on
+    # the host after the previous update's priorities were written back, so nothing overlaps.
+    buf = _filled_lap_buffer(100_000, obs_dim, act_dim)
+    rng = np.random.default_rng(1)
+    bursts = []
+    for _ in range(5):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            sampled, idx = buf.sample_prioritized(rng, 256)
+            state, _, prio = update(state, sampled)
+            buf.update_priority(idx, np.asarray(prio))
+        jax.block_until_ready(state)
+        bursts.append((time.perf_counter() - t0) / n)
     return {
         "updates_per_s": 1 / min(times),
         "ms_best": 1e3 * min(times),
         "ms_median": 1e3 * statistics.median(times),
+        "burst_ms_best": 1e3 * min(bursts),
+        "burst_outside_update_ms": 1e3 * (min(bursts) - min(times)),
         "xla_flops": float(cost.get("flops", float("nan"))),
         "n": n,
     }
+
+
+def _filled_lap_buffer(rows: int, obs_dim: int, act_dim: int) -> Any:
+    """td3's PrioritizedReplay holding ``rows`` random transitions (episodes of 1000) and priorities."""
+    from td3.agent.lap import PrioritizedReplay
+
+    rng = np.random.default_rng(0)
+    buf = PrioritizedReplay(1_000_000, obs_dim, act_dim)
+    obs = rng.standard_normal(obs_dim).astype(np.float32)
+    for i in range(rows):
+        nxt = rng.standard_normal(obs_dim).astype(np.float32)
+        end = (i + 1) % 1000 == 0
+        buf.add(obs, rng.uniform(-1, 1, act_dim).astype(np.float32), 0.0, nxt, False, end)
+        obs = rng.standard_normal(obs_dim).astype(np.float32) if end else nxt
+    buf.update_priority(np.arange(rows), rng.uniform(1.0, 3.0, rows))
+    return buf
 
 
 def worker_td7_reference(env_id: str, ph: Phases, seed: int, folder: str) -> dict[str, Any]:
