@@ -387,3 +387,22 @@ def test_export_holds_the_key_order_and_the_clipped_normalizer(two_seeds, tmp_pa
     clipped = obs.copy()
     clipped[:8] = np.asarray(norm.mean) + 5 * (np.sqrt(np.asarray(norm.var)) + 0.01)  # exactly at the clip
     assert np.allclose(policy(clipped[:8]), want[:8], atol=1e-5)
+
+
+def test_the_committed_fetchpush_summary_by_hand(tmp_path) -> None:
+    """results/her-push (three seeds to 500k) summarized again: the seeds' final success rates 1.0, 0.2
+    and 1.0 give a mean of 0.7333 and a t-interval of 0.7333 +- 4.303 * 0.4619 / sqrt(3) = [-0.414, 1.881],
+    which a rate's interval shows clipped to [0, 1]."""
+    import shutil
+
+    from td3.sweeps.summary import summarize
+
+    committed = Path(__file__).resolve().parent.parent / "results" / "her-push"
+    out = tmp_path / "her-push"
+    shutil.copytree(committed, out, ignore=shutil.ignore_patterns("tune", "checkpoints", "tb"))
+    (row,) = summarize(out).rows
+    assert (row["seeds"], row["seeds_done"]) == (3, 3)
+    assert row["success_final_mean"] == pytest.approx(0.7333333, abs=1e-6)
+    assert (row["success_ci95_low"], row["success_ci95_high"]) == (0.0, 1.0)
+    unclipped = 0.7333333 - 4.302653 * np.std([1.0, 0.2, 1.0], ddof=1) / np.sqrt(3)
+    assert unclipped == pytest.approx(-0.41404, abs=1e-4)

@@ -147,6 +147,7 @@ def summarize(out: str | Path) -> Summary:
         mean, low, high = stats.t_interval(finals)
         won = [_final_success(r.path) for r in done]  # goal envs: the final evaluation's success rate
         won_mean, won_low, won_high = stats.t_interval([w for w in won if w is not None])
+        won_low, won_high = (float(np.clip(x, 0.0, 1.0)) for x in (won_low, won_high))  # a rate's interval
         best, best_step = stats.best_mean(done) if done else (math.nan, -1)
         rows.append(
             {
