@@ -2,11 +2,13 @@
 
 Run from the repository root::
 
-    python benchmarks/her_sb3.py --env FetchPush-v4 --steps 500000 --seed 0 --out runs/sb3-her/FetchPush-v4/s0
+    python benchmarks/her_sb3.py --env FetchPush-v4 --steps 500000 --seed 0 \\
+        --out results/sb3-her/FetchPush-v4/s0
 
-It writes ``OUT/eval.csv`` in td3's format (``step,return_mean,return_std,return_min,return_max,episodes,
-wall_s,success_rate``), so its curve can be plotted next to ``td3 train FetchPush-v4 --preset her``'s,
-and ``OUT/summary.json`` (library versions, settings, wall time, env steps per second with and without
+It writes ``OUT/eval.csv`` in td3's format (``step,return_mean,return_std,return_min,return_max,
+episodes,wall_s,success_rate``) and an ``OUT/config.json`` naming the env, the setting (``sb3-td3-her``)
+and the seed, so ``td3 plot`` draws its curve next to ``td3 train FetchPush-v4 --preset her``'s; and
+``OUT/summary.json`` (library versions, settings, wall time, env steps per second with and without
 the evaluations).
 
 Matched to the preset: TD3 with ``HerReplayBuffer`` (``future``, k = 4) and ``MultiInputPolicy`` (the
@@ -123,6 +125,24 @@ class EvalCallback(BaseCallback):
         )
 
 
+def write_record(args: argparse.Namespace) -> None:
+    """OUT/config.json with what ``td3 plot`` and ``td3 compare`` read of a run (td3's run format: env,
+    a setting's name, seed), so SB3's curve is drawn beside td3's. It is not a td3 run: nothing resumes it.
+    """
+    from td3.store.rundir import RUN_FORMAT
+
+    record = dict(
+        format=RUN_FORMAT,
+        env_name=args.env,
+        env_id=args.env,
+        preset="sb3-td3-her",
+        seed=args.seed,
+        library=dict(name="stable-baselines3", version=version("stable-baselines3")),
+        written_by="benchmarks/her_sb3.py",
+    )
+    (args.out / "config.json").write_text(json.dumps(record, indent=2) + "\n")
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.partition("\n")[0])
     p.add_argument("--env", default="FetchPush-v4", help="a Gymnasium-Robotics goal env id")
@@ -174,6 +194,7 @@ def main(argv: list[str] | None = None) -> int:
         device=args.device,
         **settings,
     )
+    write_record(args)
     callback = EvalCallback(gym.make(args.env), env, args.eval_every, args.eval_episodes, args.seed, args.out)
     model.learn(total_timesteps=args.steps, callback=callback)
     wall = time.perf_counter() - callback.start

@@ -9,6 +9,10 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+from td3.agent.networks import cpu_flags, cpu_has_bf16_matmul
+
+MATMUL_FLAGS = {"avx2", "fma", "avx512f", "avx512_bf16", "avx512_vnni", "amx_bf16", "amx_tile"}
+
 
 def machine() -> dict[str, Any]:
     model = "unknown"
@@ -30,6 +34,8 @@ def machine() -> dict[str, Any]:
         "python": platform.python_version(),
         "load_avg_1m": os.getloadavg()[0],
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "matmul_flags": sorted(cpu_flags() & MATMUL_FLAGS),  # what the CPU multiplies matrices with
+        "auto_matmul_dtype": "bfloat16" if cpu_has_bf16_matmul() else "float32",  # matmul_dtype=auto here
     }
 
 
