@@ -26,7 +26,7 @@ from .td7 import best_matmul_rate, td7_matmuls
 from .workers import SCRIPT, Variant, run_one, run_worker, spawned, td3_key
 
 INSTALL_HINT = 'pip install -e ".[bench]"'
-REFERENCE = "td7_ref"  # result key of the authors' TD7 code
+REFERENCE = "td7_ref"  # result key and worker kind of the authors' TD7 code
 
 
 def fmt(x: float | None, unit: str = "", digits: int = 0) -> str:
@@ -214,8 +214,7 @@ def training_rounds(args: argparse.Namespace, log: Callable[[str], None]) -> dic
         for lib in order[i % len(order) :] + order[: i % len(order)]:
             log(f"round {i + 1}/{args.rounds}: {names[lib]}")
             v = variant_of.get(lib)
-            kind = "td7_ref" if lib == REFERENCE else lib
-            done[lib] = run_one("td3", args, variant=v) if v else run_one(kind, args)
+            done[lib] = run_one("td3", args, variant=v) if v else run_one(lib, args)
         rounds.append(done)
     for lib in names:
         ok = [r[lib] for r in rounds if "env_steps_per_s" in r[lib]]

@@ -152,17 +152,14 @@ def worker_td7_update(obs_dim: int, act_dim: int, dtype: str, n: int) -> dict[st
 
 
 def _filled_lap_buffer(rows: int, obs_dim: int, act_dim: int) -> Any:
-    """td3's PrioritizedReplay holding ``rows`` random transitions (episodes of 1000) and priorities."""
+    """td3's PrioritizedReplay holding ``rows`` random transitions (workers.fill_episodes) and priorities."""
     from td3.agent.lap import PrioritizedReplay
+
+    from .workers import fill_episodes
 
     rng = np.random.default_rng(0)
     buf = PrioritizedReplay(1_000_000, obs_dim, act_dim)
-    obs = rng.standard_normal(obs_dim).astype(np.float32)
-    for i in range(rows):
-        nxt = rng.standard_normal(obs_dim).astype(np.float32)
-        end = (i + 1) % 1000 == 0
-        buf.add(obs, rng.uniform(-1, 1, act_dim).astype(np.float32), 0.0, nxt, False, end)
-        obs = rng.standard_normal(obs_dim).astype(np.float32) if end else nxt
+    fill_episodes(buf, rows, rng)
     buf.update_priority(np.arange(rows), rng.uniform(1.0, 3.0, rows))
     return buf
 

@@ -166,6 +166,18 @@ def worker_peer(lib: str, env_id: str, ph: Phases, seed: int) -> dict[str, Any]:
     return out
 
 
+def fill_episodes(buf: Any, rows: int, rng: np.random.Generator) -> None:
+    """``rows`` random transitions added to ``buf`` as training adds them: 1,000-step episodes (Ant-v5's
+    time limit), through ``add``."""
+    obs_dim, act_dim = buf.obs.shape[1], buf.action.shape[1]
+    obs, action = rng.random(obs_dim, dtype=np.float32), rng.random(act_dim, dtype=np.float32)
+    for i in range(rows):
+        nxt = rng.random(obs_dim, dtype=np.float32)
+        end = (i + 1) % 1000 == 0
+        buf.add(obs, action, 0.0, nxt, False, end)
+        obs = rng.random(obs_dim, dtype=np.float32) if end else nxt
+
+
 def worker_buffer() -> dict[str, Any]:
     """Peak RSS of a full 1M-transition Ant-sized replay buffer plus a few updates."""
     import resource
@@ -190,13 +202,7 @@ def worker_buffer() -> dict[str, Any]:
     before = rss_mb("VmRSS")
     buf = ReplayBuffer(BUFFER, ANT_OBS, ANT_ACT)
     rng = np.random.default_rng(0)
-    # Filled through add() as training fills it: 1,000-step episodes (Ant-v5's time limit).
-    obs, action = rng.random(ANT_OBS, dtype=np.float32), rng.random(ANT_ACT, dtype=np.float32)
-    for i in range(BUFFER):
-        nxt = rng.random(ANT_OBS, dtype=np.float32)
-        end = (i + 1) % 1000 == 0
-        buf.add(obs, action, 0.0, nxt, False, end)
-        obs = rng.random(ANT_OBS, dtype=np.float32) if end else nxt
+    fill_episodes(buf, BUFFER, rng)
     filled = rss_mb("VmRSS")
     agent = TD3(td3.TD3Config(hidden_sizes=HIDDEN, batch_size=BATCH), ANT_OBS, ANT_ACT)
     state = agent.init(jax.random.PRNGKey(0))

@@ -23,7 +23,7 @@ from td3.agent.networks import Linear
 def elu(x: jax.Array) -> jax.Array:
     """ELU: x where x > 0, else exp(x) - 1 (torch's F.elu to float32 rounding). Written with exp rather
     than expm1, which XLA's CPU backend evaluates more slowly: 4% of td7's update on one core (measured
-    on Ant-v5's sizes, benchmarks/bench.py --td7)."""
+    at Ant-v5's sizes, the two versions interleaved in one process; docs/td7.md)."""
     return jnp.where(x > 0, x, jnp.exp(jnp.minimum(x, 0.0)) - 1.0)
 
 
