@@ -7,6 +7,7 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -57,16 +58,23 @@ def test_episode_window_counts_whole_episodes_and_their_bursts(monkeypatch) -> N
     monkeypatch.setattr(clock.time, "perf_counter", lambda: now[0])
     env = clock.StepClock(_Episodes(3, now), first=4, last=10)
     env.reset()
-    for _ in range(14):
+    bursts = 0
+    for _ in range(20):
         _, _, _, truncated, _ = env.step(np.zeros(1))
         if truncated:
-            now[0] += 30.0  # the burst of updates at the episode's end, before the next reset
+            bursts += 1
+            now[0] += 100.0 if bursts == 1 else 30.0  # the first burst also compiles
             env.reset()
-    # Episodes start at steps 0, 3, 6, 9, 12: from 6 (the first at or after 4) to 12 (at or after 10),
-    # two whole episodes: 6 steps and 2 bursts, 6 + 60 seconds.
+    # Episodes start at steps 0, 3, 6, 9, 12, 15, 18; the first at or after 4 is 6. skip=0: from 6 to
+    # 12 (the first at or after 6 + 6), two episodes, 6 steps and two 30 s bursts, 6 + 60 seconds.
+    w = clock.episode_window(env, 4, 10, skip=0)
+    assert (w["first_step"], w["steps"], w["episodes"], w["seconds"]) == (6, 6, 2, 66.0)
+    # The default skips one episode: from 9 to 15, the same count of steps and bursts.
     w = clock.episode_window(env, 4, 10)
-    assert (w["steps"], w["episodes"], w["seconds"]) == (6, 2, 66.0)
+    assert (w["first_step"], w["steps"], w["episodes"], w["seconds"]) == (9, 6, 2, 66.0)
     assert w["env_steps_per_s"] == 6 / 66.0
+    with pytest.raises(RuntimeError, match="no 6 env steps"):
+        clock.episode_window(env, 4, 10, skip=3)  # would open at 15 and close at 21: not made
 
 
 def test_per_minute_counts_a_seed_that_never_got_there(tmp_path, monkeypatch, capsys) -> None:

@@ -90,6 +90,44 @@ def test_the_sum_tree_finds_what_a_cumulative_sum_finds_and_keeps_exact_totals()
     np.testing.assert_array_equal(tree.find(targets), np.searchsorted(np.cumsum(values), targets))
 
 
+def _set_deduplicated(nodes: np.ndarray, leaves: int, idx: np.ndarray, values: np.ndarray) -> None:
+    """The sum tree's write as first written: parents deduplicated level by level (np.unique)."""
+    i = np.asarray(idx, np.int64) + leaves
+    nodes[i] = values
+    while i.size and i[0] > 1:
+        i = np.unique(i // 2)
+        nodes[i] = nodes[2 * i] + nodes[2 * i + 1]
+
+
+def _find_where(nodes: np.ndarray, leaves: int, targets: np.ndarray) -> np.ndarray:
+    i = np.ones(len(targets), np.int64)
+    rest = np.asarray(targets, np.float64).copy()
+    while i[0] < leaves:
+        left = nodes[2 * i]
+        right = rest > left
+        rest = np.where(right, rest - left, rest)
+        i = 2 * i + right
+    return i - leaves
+
+
+def test_the_sum_tree_keeps_the_bits_of_its_first_version() -> None:
+    """The faster write (no deduplication) and descent (no np.where) give every node and every found
+    index bit for bit as the first version did, over many writes with repeated indices, so td7 runs and
+    their checkpoints are unchanged by them."""
+    rng = np.random.default_rng(11)
+    tree = SumTree(5000)
+    nodes = np.zeros_like(tree.nodes)
+    for _ in range(200):
+        idx = rng.integers(0, 5000, 256)
+        idx[:8] = idx[8]  # repeated indices: the last value wins in both
+        values = rng.uniform(1.0, 3.0, 256) ** rng.uniform(0.2, 2.0)
+        tree.set(idx, values)
+        _set_deduplicated(nodes, tree.leaves, idx, values)
+        np.testing.assert_array_equal(tree.nodes, nodes)
+        targets = rng.random(256) * tree.total
+        np.testing.assert_array_equal(tree.find(targets), _find_where(nodes, tree.leaves, targets))
+
+
 def test_prioritized_replay_gives_new_rows_the_max_priority_and_resets_it() -> None:
     buf = PrioritizedReplay(8, 1, 1)
     for i in range(3):

@@ -74,22 +74,34 @@ def window(clock: StepClock, first: int, last: int) -> dict[str, float]:
     }
 
 
-def episode_window(clock: StepClock, first: int, last: int) -> dict[str, float]:
-    """The window from the first episode start at or after step ``first`` to the first at or after
-    ``last``: whole episodes, each with its burst of updates. Needs the run to go on past ``last`` into
-    the next episode."""
+# episodes a burst learner runs past S+W+N: the skipped one, the window's last, one to close it
+BURST_EPISODES = 3
+
+
+def episode_window(clock: StepClock, first: int, last: int, skip: int = 1) -> dict[str, float]:
+    """The rate over whole episodes, each with its burst of updates, for ``last - first`` env steps.
+
+    The window opens at the episode start that comes ``skip`` episodes after the first one at or after
+    step ``first``, and closes at the first episode start at least ``last - first`` steps later. With
+    ``skip=1`` a learner that starts its bursts at the end of the first learning episode has run (and
+    compiled) its first burst before the window opens, as it has in a long run. The run must go on for
+    ``skip + 1`` more episodes past ``last``.
+    """
     marks = clock.episode_starts
-    begin = next((m for m in marks if m[0] >= first), None)
-    end = next((m for m in marks if m[0] >= last), None)
-    if begin is None or end is None or end[0] <= begin[0]:
+    after = [m for m in marks if m[0] >= first]
+    begin = after[skip] if len(after) > skip else None
+    end = next((m for m in after if begin is not None and m[0] >= begin[0] + last - first), None)
+    if begin is None or end is None:
         raise RuntimeError(
-            f"no whole episode between env steps {first} and {last} (made {clock.calls} steps)"
+            f"no {last - first} env steps of whole episodes after env step {first} and {skip} more "
+            f"episodes (made {clock.calls} steps)"
         )
     return {
         "env_steps_per_s": (end[0] - begin[0]) / (end[1] - begin[1]),
         "steps": end[0] - begin[0],
         "seconds": end[1] - begin[1],
         "episodes": sum(1 for m in marks if begin[0] <= m[0] < end[0]),
+        "first_step": begin[0],
     }
 
 

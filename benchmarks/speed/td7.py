@@ -18,8 +18,9 @@ shapes and XLA's count, the CPU's best float32 matmul rate as the limit, and the
   updates and a checkpoint assessment at each episode's end), through Gymnasium's API.
 
 td7 and the reference train in bursts at episode ends, so their training rate is taken over whole
-episodes (``clock.episode_window``): between the first episode start at or after step S+W and the first
-at or after S+W+N, where every env step has been followed by its update.
+episodes (``clock.episode_window``): N env steps from the second episode start at or after step S+W, so
+that the first burst (td7's compilation of its update and checkpoint) is behind the window, as it is in a
+long run, and every env step in it has been followed by its update.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from .clock import Phases, StepClock, episode_window
+from .clock import BURST_EPISODES, Phases, StepClock, episode_window
 from .limit import Matmul, time_matmul
 
 HIDDEN = ZS = 256  # the td7 preset's widths (the authors' hdim and zs_dim)
@@ -183,7 +184,7 @@ def worker_td7_reference(env_id: str, ph: Phases, seed: int, folder: str) -> dic
     state, _ = env.reset(seed=seed)
     allow_train, ep_steps, ep_return = False, 0, 0.0
     t0 = time.perf_counter()
-    for t in range(ph.total + limit + 1):
+    for t in range(ph.total + (limit + 1) * BURST_EPISODES):
         action = agent.select_action(np.array(state)) if allow_train else env.action_space.sample()
         next_state, reward, terminated, truncated, _ = env.step(action)
         ep_steps, ep_return = ep_steps + 1, ep_return + float(reward)

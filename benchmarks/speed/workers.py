@@ -23,7 +23,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from .clock import Phases, StepClock, episode_window, file_barrier, window
+from .clock import BURST_EPISODES, Phases, StepClock, episode_window, file_barrier, window
 from .settings import BATCH, BUFFER, EXPL_NOISE, HIDDEN, LR, PEERS, POLICY_DELAY
 
 SCRIPT = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "bench.py")
@@ -94,6 +94,9 @@ def worker_td3(
         clocks.append(StepClock(env, ph.first, ph.total, barrier))
         return clocks[0]
 
+    bursts = variant.algorithm == "td7"  # trains at episode ends: see clock.episode_window
+    spec = gym.spec(env_id)
+    steps = ph.total + ((spec.max_episode_steps or 1000) + 1) * (BURST_EPISODES if bursts else 0)
     config = td3.TD3Config(
         hidden_sizes=HIDDEN,
         batch_size=BATCH,
@@ -103,7 +106,7 @@ def worker_td3(
         buffer_size=BUFFER,
         expl_noise=EXPL_NOISE,
         start_steps=ph.start,
-        eval_every=ph.total + 1,
+        eval_every=steps + 1,  # no evaluation inside the run
         eval_episodes=1,
         checkpoint_every=0,
         matmul_dtype=variant.dtype,
@@ -111,9 +114,6 @@ def worker_td3(
         overlap_updates=variant.overlap,
         algorithm=variant.algorithm,  # td7's other settings are its fields' defaults
     )
-    bursts = variant.algorithm == "td7"  # trains at episode ends: on into the next episode, see below
-    spec = gym.spec(env_id)
-    steps = ph.total + ((spec.max_episode_steps or 1000) + 1 if bursts else 0)
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="td3-bench-") as tmp:
         td3.train(factory, config, steps=steps, seed=seed, out=Path(tmp) / "run", progress=False)

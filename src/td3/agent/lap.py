@@ -8,10 +8,11 @@ uses it (min_priority 1, alpha 0.4).
   ``min_priority * x`` above, summed over the critics and averaged over the batch; no importance weights.
 
 Sampling is proportional to priority from a sum tree (``SumTree``): a complete binary tree of partial sums
-held in one numpy array, written and descended for a whole batch at a time. With a 1M buffer a batch of
-256 is drawn and its priorities written back in about a tenth of a millisecond each, where the authors'
-cumulative sum over the whole buffer (torch.cumsum, then searchsorted) costs about a millisecond an update
-on a CPU (benchmarks/lap_sampling.py measures both).
+held in one numpy array, written and descended for a whole batch at a time, one level per numpy call. With
+a 1M buffer a batch of 256 is drawn and its priorities written back in about 0.1-0.2 ms each, where a
+cumulative sum over the whole buffer (the authors' torch.cumsum, then searchsorted) reads every priority
+for every batch. ``benchmarks/bench.py --td7`` reports what a burst spends outside the update
+(``burst_outside_update_ms``): this sampling and write-back, the batch's transfer and the sync.
 """
 
 from __future__ import annotations
@@ -53,24 +54,37 @@ class SumTree:
         """The first ``n`` values."""
         return self.nodes[self.leaves : self.leaves + n]
 
+    @property
+    def depth(self) -> int:
+        """Levels below the root: log2 of the leaves."""
+        return self.leaves.bit_length() - 1
+
     def set(self, idx: np.ndarray, values: np.ndarray) -> None:
-        """values[k] at index idx[k] (a repeated index takes its last value), partial sums recomputed."""
+        """values[k] at index idx[k] (a repeated index takes its last value), partial sums recomputed.
+
+        Each level's parents are recomputed from their two children; a parent shared by several indices
+        is recomputed as often, to the same sum (cheaper than deduplicating the indices at every level).
+        """
+        nodes = self.nodes
         i = np.asarray(idx, np.int64) + self.leaves
-        self.nodes[i] = values
-        while i.size and i[0] > 1:
-            i = np.unique(i // 2)
-            self.nodes[i] = self.nodes[2 * i] + self.nodes[2 * i + 1]
+        nodes[i] = values
+        for _ in range(self.depth):
+            i = i >> 1
+            left = i << 1
+            nodes[i] = nodes.take(left) + nodes.take(left + 1)
 
     def find(self, targets: np.ndarray) -> np.ndarray:
         """For each target in [0, total): the first index whose running sum reaches it (as
         ``searchsorted(cumsum(values), target)`` would give)."""
+        nodes = self.nodes
         i = np.ones(len(targets), np.int64)
-        rest = np.asarray(targets, np.float64).copy()
-        while i[0] < self.leaves:
-            left = self.nodes[2 * i]
+        rest = np.array(targets, np.float64)
+        for _ in range(self.depth):
+            i <<= 1
+            left = nodes.take(i)
             right = rest > left
-            rest = np.where(right, rest - left, rest)
-            i = 2 * i + right
+            rest -= left * right  # left where the target lies right of it, exactly 0.0 elsewhere
+            i += right
         return i - self.leaves
 
 
