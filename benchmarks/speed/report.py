@@ -385,7 +385,10 @@ def main(argv: list[str] | None = None) -> int:
         run_worker(args)
         return 0
     t_begin = time.perf_counter()
-    command = "python " + " ".join(shlex.quote(a) for a in [os.path.relpath(SCRIPT), *sys.argv[1:]])
+    # The reference checkout is named by its folder's name only: results name no machine paths.
+    ref = args.td7_reference
+    shown = [ref.name if ref is not None and Path(a).resolve() == ref else a for a in sys.argv[1:]]
+    command = "python " + " ".join(shlex.quote(a) for a in [os.path.relpath(SCRIPT), *shown])
     results: dict[str, Any] = {}
     obs_dim, act_dim = env_spaces(args.env)
 
@@ -449,6 +452,8 @@ def main(argv: list[str] | None = None) -> int:
         internal = ("worker", "result", "seed", "cpu", "barrier", "parties", "json", "dtype", "overlap")
         settings = {k: v for k, v in vars(args).items() if k not in internal}
         settings["variants"] = [v.key for v in args.variants]
+        if ref is not None:
+            settings["td7_reference"] = ref.name
         payload = {"command": command, "settings": settings, "machine": mach, "versions": vers, **results}
         args.json.write_text(json.dumps(payload, indent=2, default=str) + "\n")
         print(f"wrote {args.json}")
