@@ -27,6 +27,7 @@ import numpy as np
 import pytest
 
 from td3.sweeps.driver import unfinished
+from td3.sweeps.trial import cores_held
 
 pytestmark = [
     pytest.mark.needs_module("ray", 'the extra: pip install -e ".[sweep]"'),
@@ -268,7 +269,9 @@ def test_grid_sweep_trials_run_in_fresh_pinned_processes(grid_sweep) -> None:
     steps = {d: [r["step"] for r in rs] for d, rs in results.items()}
     assert all(s == list(range(0, STEPS + 1, 250)) for s in steps.values())  # every evaluation reported
     cores = {r["cores"] for rs in results.values() for r in rs}
-    if len(os.sched_getaffinity(0)) >= 2:
+    # Another sweep's trial holding a core (a long run beside the tests) leaves these trials one slot;
+    # in CI nothing else runs, so there the check always holds.
+    if len(os.sched_getaffinity(0)) >= 2 and not cores_held():
         assert all(c.isdigit() for c in cores) and len(cores) >= 2, cores  # one core each, two in use
 
 

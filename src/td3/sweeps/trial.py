@@ -28,6 +28,25 @@ _HELD_LOCKS: list[Any] = []  # the core lock this worker holds; the kernel drops
 CORE_WAIT_S = 30.0  # how long a trial waits for the cores of a trial that just ended (its process exiting)
 
 
+def core_lock_dir() -> Path:
+    """Where the trials of every td3 sweep on this machine (this user) hold their cores' locks."""
+    return Path(tempfile.gettempdir()) / f"td3-cores-{os.getuid()}"
+
+
+def cores_held() -> list[str]:
+    """The core slots some live process holds now (their lock files' names), from any sweep."""
+    held = []
+    for path in sorted(core_lock_dir().glob("cores-*.lock")):
+        with open(path, "a") as f:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                held.append(path.stem)
+            else:
+                fcntl.flock(f, fcntl.LOCK_UN)
+    return held
+
+
 def _claim_cores(n: int, wait_s: float = CORE_WAIT_S) -> list[int]:
     """Pin this whole process (every thread) to ``n`` cores no other td3 trial on this node holds.
 
@@ -46,7 +65,7 @@ def _claim_cores(n: int, wait_s: float = CORE_WAIT_S) -> list[int]:
     cores = sorted(os.sched_getaffinity(0))
     n = min(n, len(cores))
     slots = [cores[k * n : (k + 1) * n] for k in range(len(cores) // n)]
-    lock_dir = Path(tempfile.gettempdir()) / f"td3-cores-{os.getuid()}"
+    lock_dir = core_lock_dir()
     lock_dir.mkdir(exist_ok=True)
     deadline = time.monotonic() + wait_s
     chosen = None
