@@ -1,5 +1,6 @@
 """The benchmark's own arithmetic: td7's matmul count, the whole-episode window, the per-minute table."""
 
+import csv
 import json
 import math
 import sys
@@ -13,6 +14,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "benchmarks"))
 sys.path.insert(0, str(ROOT / "scripts"))
 
+import heldout_success  # noqa: E402
 import per_minute  # noqa: E402
 from speed import clock  # noqa: E402
 from speed.td7 import td7_matmuls  # noqa: E402
@@ -99,3 +101,34 @@ def test_per_minute_counts_a_seed_that_never_got_there(tmp_path, monkeypatch, ca
     # the median of (1.67 minutes, never) is never: half the seeds did not get there
     assert per_minute.summary([5000 / 50.0 / 60, math.inf]) == "not reached [2, not reached]"
     assert "5k, not by 10k" in capsys.readouterr().out
+
+
+def test_heldout_success_writes_a_row_a_run_with_its_wilson_interval(tmp_path, monkeypatch) -> None:
+    from td3.use.evaluate import Scores
+
+    # 8 of 10: Wilson's centre (0.8 + 1.96^2/20) / (1 + 1.96^2/10) = 0.7167, half-width
+    # 1.96 sqrt(0.016 + 1.96^2/400) / 1.3841 = 0.2266, so [0.4902, 0.9433].
+    low, high = heldout_success.wilson(8, 10)
+    assert (low, high) == (pytest.approx(0.4902, abs=1e-4), pytest.approx(0.9433, abs=1e-4))
+    outcomes = {"s0": [1.0] * 8 + [0.0] * 2, "s1": [0.0] * 10}
+
+    def fake(run, episodes, seed):
+        assert (episodes, seed) == (10, 500)
+        success = np.array(outcomes[Path(run).name])
+        return Scores(np.where(success > 0, -5.0, -50.0), np.full(10, 50), success), 1500000
+
+    monkeypatch.setattr(heldout_success, "evaluate_run", fake)
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "heldout.csv"
+    runs = [str(Path("sweep", "FetchPush-v4", "her", s)) for s in ("s0", "s1")]
+    assert heldout_success.main([*runs, "--episodes", "10", "--seed", "500", "--out", str(out)]) == 0
+    outcomes["s1"] = [1.0] * 10  # evaluated again: its row is replaced, s0's kept
+    assert heldout_success.main([runs[1], "--episodes", "10", "--seed", "500", "--out", str(out)]) == 0
+    with out.open() as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["env"], r["setting"], r["seed"], r["success_rate"]) for r in rows] == [
+        ("FetchPush-v4", "her", "0", "0.8"),
+        ("FetchPush-v4", "her", "1", "1.0"),
+    ]
+    assert rows[0]["ci95_low"] == "0.4902" and rows[0]["return_mean"] == "-14.0"  # (8 x -5 + 2 x -50) / 10
+    assert float(rows[1]["ci95_low"]) == pytest.approx(0.7225, abs=1e-4)  # 10 of 10: 1 / (1 + 1.96^2/10)
