@@ -51,7 +51,8 @@ def row(run: Path, episodes: int, seed: int) -> dict[str, object]:
     rate = success_rate(scores.success)
     if math.isnan(rate):
         raise SystemExit(f"{run}: its env reports no is_success; this script is for goal envs")
-    low, high = wilson(int(round(rate * episodes)), episodes)
+    known = scores.success[np.isfinite(scores.success)]  # the interval over the episodes that reported
+    low, high = wilson(int(known.sum()), known.size)
     parts = run.parts
     return {
         "run": os.path.relpath(run),
