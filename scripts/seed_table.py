@@ -24,7 +24,8 @@ Below the first table, issue 15's bfloat16 rule, fixed before the runs: on Ant-v
 "last 5 <= 500k" mean over seeds 0-2 with bfloat16 matmuls against float32's; if on both tasks the
 bfloat16 mean is at least 90% of the float32 mean and the two 95% intervals overlap, the default becomes
 ``matmul_dtype="auto"``, otherwise float32 stays. A task fails once it has seeds 0-2 of both; the
-decision is "pending" until a task fails or both pass.
+decision is "pending" until a task fails or both pass. Issue 55's rule for td7 follows, the same way on
+td7's return at 300k over seeds 0-2 (td7 with bfloat16 matmuls against td7 in float32).
 """
 
 from __future__ import annotations
@@ -32,6 +33,8 @@ from __future__ import annotations
 import math
 import sys
 from collections import defaultdict
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -168,7 +171,8 @@ def main(argv: list[str]) -> int:
     print(markdown(head, rows))
     print()
     found = groups(roots)
-    print(bf16_rule(found))
+    for rule in RULES:
+        print(bf16_rule(found, rule))
     td7 = td7_table(found)
     if td7:
         print()
@@ -176,26 +180,60 @@ def main(argv: list[str]) -> int:
     return 0
 
 
+TD7_STEP = 300_000
 BF16_TASKS = ("Ant-v5", "HalfCheetah-v5")
 BF16_SEEDS = (0, 1, 2)
 
 
-def bf16_rule(found: dict[tuple[str, str], list[Run]]) -> str:
-    """Issue 15's decision on the default matmul dtype, from seeds 0-2 of both settings on both tasks."""
+@dataclass(frozen=True)
+class DtypeRule:
+    """A bfloat16-default rule fixed before its runs: on each of BF16_TASKS, the measure over seeds 0-2
+    with bfloat16 matmuls at least 90% of float32's mean, and the two 95% t-intervals overlapping."""
+
+    title: str
+    float32: str  # the float32 setting's name, as td3 plot labels it
+    measure_name: str
+    measure: Callable[[Run], float]
+    step: int  # the step every seed must have reached
+    passes_to: str  # the default when both tasks pass
+
+
+RULES = (
+    DtypeRule("issue 15, TD3", "fujimoto", "last 5 <= 500k", _last5, 500_000, 'matmul_dtype="auto" for TD3'),
+    DtypeRule(
+        "issue 55, td7",
+        "td7",
+        "at 300k",
+        lambda run: _value_at(run, TD7_STEP),
+        TD7_STEP,
+        'matmul_dtype="auto" for td7',
+    ),
+)
+
+
+def bf16_rule(found: dict[tuple[str, str], list[Run]], rule: DtypeRule = RULES[0]) -> str:
+    """A rule's decision on the default matmul dtype, from seeds 0-2 of both settings on both tasks."""
     lines, passes = (
-        ["bfloat16 rule (last 5 <= 500k, seeds 0-2; bf16 >= 90% of f32 and intervals overlap):"],
+        [
+            f"bfloat16 rule, {rule.title} ({rule.measure_name}, seeds 0-2; "
+            "bf16 >= 90% of f32 and intervals overlap):"
+        ],
         [],
     )
     for env in BF16_TASKS:
         measured = {}
-        for name, setting in (("float32", "fujimoto"), ("bfloat16", "fujimoto, matmul_dtype=bfloat16")):
+        for name, setting in (
+            ("float32", rule.float32),
+            ("bfloat16", f"{rule.float32}, matmul_dtype=bfloat16"),
+        ):
             runs = {r.seed: r for r in found.get((env, setting), [])}
-            values = [_last5(runs[s]) if s in runs else math.nan for s in BF16_SEEDS]
+            values = [rule.measure(runs[s]) if s in runs else math.nan for s in BF16_SEEDS]
             measured[name] = values
         if any(math.isnan(v) for vs in measured.values() for v in vs):
             got = {k: sum(not math.isnan(v) for v in vs) for k, vs in measured.items()}
             lines.append(
-                f"  {env}: pending (seeds at 500k: float32 {got['float32']}/3, bfloat16 {got['bfloat16']}/3)"
+                f"  {env}: pending (seeds at {rule.step // 1000}k: "
+                f"float32 {got['float32']}/3, bfloat16 {got['bfloat16']}/3)"
             )
             passes.append(None)
             continue
@@ -219,11 +257,10 @@ def bf16_rule(found: dict[tuple[str, str], list[Run]]) -> str:
     elif None in passes:
         lines.append("  decision: pending")
     else:
-        lines.append("  decision: matmul_dtype=auto")
+        lines.append(f"  decision: {rule.passes_to}")
     return "\n".join(lines)
 
 
-TD7_STEP = 300_000
 # The wall-clock goals of the TD7 issue: the first evaluation at or above these returns.
 THRESHOLDS = {"Ant": 3000.0, "Humanoid": 5000.0}
 

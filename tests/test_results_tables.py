@@ -98,3 +98,42 @@ def test_one_copy_of_table_1() -> None:
         "InvertedDoublePendulum",
         "Custom",
     ]
+
+
+def test_the_td7_bfloat16_rule_by_hand(tmp_path: Path) -> None:
+    """Issue 55's rule: td7's return at 300k over seeds 0-2, bfloat16 against float32, on Ant-v5 and
+    HalfCheetah-v5; a task passes at a ratio of at least 0.90 with overlapping 95% intervals."""
+    at300 = {
+        ("Ant-v5", "float32"): [5000, 4000, 6000],  # 5000 +- 4.303 * 1000 / sqrt(3) = [2516, 7484]
+        ("Ant-v5", "bfloat16"): [4600, 4400, 4500],  # 4500 +- 248 = [4252, 4748]; ratio 0.90 exactly
+        ("HalfCheetah-v5", "float32"): [15000, 16000, 17000],  # [13516, 18484]
+        ("HalfCheetah-v5", "bfloat16"): [10000, 11000, 12000],  # [8516, 13484]: below 13516
+    }
+    for (env, dtype), finals in at300.items():
+        config = {**preset("td7", env).to_dict(), "matmul_dtype": dtype}
+        for seed, final in enumerate(finals):
+            write_run(
+                tmp_path / env / dtype,
+                f"s{seed}",
+                seed,
+                [0, 300_000],
+                [0.0, final],
+                env,
+                "td7",
+                config=config,
+            )
+    out = subprocess.run(
+        [sys.executable, str(SCRIPT), str(tmp_path)], capture_output=True, text=True, check=True, timeout=120
+    ).stdout
+    rule = out[out.index("bfloat16 rule, issue 55") :].splitlines()[:4]
+    assert rule[1] == (
+        "  Ant-v5: float32 5000 [2516, 7484], bfloat16 4500 [4252, 4748]: ratio 0.90, "
+        "intervals overlap -> pass"
+    )
+    assert rule[2] == (
+        "  HalfCheetah-v5: float32 16000 [13516, 18484], bfloat16 11000 [8516, 13484]: ratio 0.69, "
+        "intervals do not overlap -> fail"
+    )
+    assert rule[3] == "  decision: keep float32 (fails on HalfCheetah-v5)"
+    # issue 15's TD3 rule sees no fujimoto runs here
+    assert "  decision: pending" in out[: out.index("bfloat16 rule, issue 55")]
