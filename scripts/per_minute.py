@@ -1,16 +1,23 @@
-"""Minutes to a score on a CPU, per preset: the committed runs' env steps to the threshold times the
-training rate ``benchmarks/bench.py --td7`` measured for each preset on the machine it names.
+"""Minutes to a score on a CPU, per preset: the committed runs' env steps to the threshold, timed with
+the rates ``benchmarks/bench.py --td7`` measured for each preset on the machine it names.
 
     python scripts/per_minute.py results/bench-td7-Ant-v5.json results/bench-td7-HalfCheetah-v5.json \\
         results/bench-td7-Humanoid-v5.json [--json results/per_minute.json]
 
 Each bench JSON is one ``bench.py --env ENV --td7 ...`` run (every preset trained one after the other in
 that run, on all the machine's cores, one seed, as a user runs ``td3 train``). For each task and preset,
-every committed seed's first evaluation at or above the threshold gives its env steps; minutes are those
-steps over the preset's measured learning-phase env-steps/s; the median and range are over every seed,
-one that never got there counted as never. Not counted: the faster uniform-random
-start, the evaluations (10 episodes every 5000 steps) and start-up, so the minutes are of training
-alone. A seed that never reached the threshold is shown with the steps it ran.
+every committed seed's first evaluation at or above the threshold gives its env steps S, and its
+config.json the random start R (start_steps) and the evaluations (eval_episodes every eval_every steps,
+the first at step 0). A seed's minutes are what ``td3 train`` spends on those S steps:
+
+    R / env_rate  +  (S - R) / learn_rate  +  evaluations before S x eval_episodes x T / env_rate
+
+with learn_rate the preset's measured learning-phase env-steps/s, env_rate the env's own random-action
+steps/s from the same run (the random start and the evaluations step the env without an update) and T
+the env's time limit (every evaluation episode counted at its full length, as trained policies run them;
+the batched policy call of the evaluation, one per ten env steps, is left out). Start-up (imports, XLA's
+compilation) is not counted. The median and range are over every seed, one that never got there counted
+as never; such a seed is shown with the steps it ran.
 """
 
 from __future__ import annotations
@@ -22,6 +29,9 @@ import math
 import statistics
 import sys
 from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
 
 ROOT = Path(__file__).resolve().parent.parent
 THRESHOLDS = {"Ant-v5": 3000.0, "HalfCheetah-v5": 10000.0, "Humanoid-v5": 5000.0}
@@ -61,6 +71,28 @@ LABELS = {
 }
 
 
+def minutes_to(steps: int, config: dict[str, float], learn_rate: float, env_rate: float, limit: int) -> dict:
+    """The minutes ``td3 train`` spends on a run's first ``steps`` env steps (the module's formula), split
+    into the random start, the learning steps and the evaluations."""
+    start = min(int(config["start_steps"]), steps)
+    evaluations = steps // int(config["eval_every"]) + 1  # at 0, eval_every, ..., up to ``steps``
+    parts = {
+        "random_start": start / env_rate / 60,
+        "learning": (steps - start) / learn_rate / 60,
+        "evaluations": evaluations * int(config["eval_episodes"]) * limit / env_rate / 60,
+    }
+    return {**parts, "total": sum(parts.values())}
+
+
+def run_config(run: Path) -> dict[str, float]:
+    """The run's start_steps, eval_every and eval_episodes, from its config.json."""
+    try:
+        config = json.loads((run / "config.json").read_text())["config"]
+        return {k: config[k] for k in ("start_steps", "eval_every", "eval_episodes")}
+    except (OSError, ValueError, KeyError) as e:
+        sys.exit(f"{run}: no readable config.json with start_steps, eval_every and eval_episodes ({e})")
+
+
 def steps_to(run: Path, threshold: float) -> tuple[int | None, int]:
     """(the first evaluated step with return_mean >= threshold or None, the last step evaluated)."""
     with (run / "eval.csv").open(newline="") as f:
@@ -96,6 +128,10 @@ def main(argv: list[str] | None = None) -> int:
             sys.exit(f"{path}: task {task} has no threshold here (one of {', '.join(THRESHOLDS)})")
         machine = machine or bench["machine"]
         threshold = THRESHOLDS[task]
+        env_rate = bench.get("env_alone", {}).get("env_steps_per_s")
+        if not env_rate:
+            sys.exit(f"{path}: no env_alone rate (a bench.py --td7 run of this version writes one)")
+        limit = int(gym.spec(task).max_episode_steps)
         for key, label in LABELS.items():
             runs = RUNS.get((task, key))
             rate = bench["train"].get(key, {}).get("env_steps_per_s")
@@ -104,8 +140,12 @@ def main(argv: list[str] | None = None) -> int:
             seeds = []
             for folder in runs:
                 hit, last = steps_to(ROOT / "results" / folder, threshold)
-                seeds.append({"run": folder, "steps": hit, "last_step": last})
-            minutes = [math.inf if s["steps"] is None else s["steps"] / rate / 60 for s in seeds]
+                seed: dict[str, Any] = {"run": folder, "steps": hit, "last_step": last}
+                if hit is not None:
+                    config = run_config(ROOT / "results" / folder)
+                    seed["minutes"] = minutes_to(hit, config, rate, env_rate, limit)
+                seeds.append(seed)
+            minutes = [math.inf if s["steps"] is None else s["minutes"]["total"] for s in seeds]
             cell = ", ".join(
                 f"{s['steps'] // 1000}k" if s["steps"] is not None else f"not by {s['last_step'] // 1000}k"
                 for s in seeds
@@ -120,6 +160,8 @@ def main(argv: list[str] | None = None) -> int:
                     "threshold": threshold,
                     "preset": key,
                     "env_steps_per_s": rate,
+                    "env_alone_steps_per_s": env_rate,
+                    "time_limit": limit,
                     "seeds": seeds,
                     "minutes": [None if m == math.inf else m for m in minutes],  # None: never got there
                 }

@@ -85,21 +85,26 @@ def test_per_minute_counts_a_seed_that_never_got_there(tmp_path, monkeypatch, ca
         run.mkdir(parents=True)
         lines = ["step,return_mean"] + [f"{s},{r}" for s, r in rows]
         (run / "eval.csv").write_text("\n".join(lines) + "\n")
+        config = {"start_steps": 1000, "eval_every": 2500, "eval_episodes": 2}
+        (run / "config.json").write_text(json.dumps({"config": config}))
     monkeypatch.setattr(per_minute, "ROOT", tmp_path)
     monkeypatch.setattr(per_minute, "RUNS", {("Ant-v5", "td3"): ["runs/s0", "runs/s1"]})
     bench = tmp_path / "bench.json"
-    bench.write_text(
-        json.dumps(
-            {"settings": {"env": "Ant-v5"}, "machine": {}, "train": {"td3": {"env_steps_per_s": 50.0}}}
-        )
-    )
+    train = {"td3": {"env_steps_per_s": 50.0}}
+    record = {"settings": {"env": "Ant-v5"}, "machine": {}, "env_alone": {"env_steps_per_s": 1000.0}}
+    bench.write_text(json.dumps({**record, "train": train}))
     out = tmp_path / "table.json"
     assert per_minute.main([str(bench), "--json", str(out)]) == 0
     row = json.loads(out.read_text())["rows"][0]
     assert [s["steps"] for s in row["seeds"]] == [5000, None]
-    assert row["minutes"] == [5000 / 50.0 / 60, None]
-    # the median of (1.67 minutes, never) is never: half the seeds did not get there
-    assert per_minute.summary([5000 / 50.0 / 60, math.inf]) == "not reached [2, not reached]"
+    # s0, 5000 steps: the random 1000 at the env's 1000/s (1 s), 4000 learning steps at 50/s (80 s), and
+    # evaluations at 0, 2500 and 5000 of 2 episodes of Ant-v5's 1000 steps at 1000/s (6 s): 87 s
+    assert row["seeds"][0]["minutes"] == pytest.approx(
+        {"random_start": 1 / 60, "learning": 80 / 60, "evaluations": 6 / 60, "total": 87 / 60}
+    )
+    assert row["minutes"] == [pytest.approx(87 / 60), None]
+    # the median of (1.45 minutes, never) is never: half the seeds did not get there
+    assert per_minute.summary([87 / 60, math.inf]) == "not reached [1, not reached]"
     assert "5k, not by 10k" in capsys.readouterr().out
 
 
